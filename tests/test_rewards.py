@@ -1,0 +1,121 @@
+"""ZSON / PSL ImageNav rewards against hand-computed values and a rotation-matrix reference."""
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from envs import rewards
+from envs.config import TaskConfig
+
+TASK = TaskConfig()
+DEG = math.pi / 180
+
+
+def _rot(yaw, pitch):
+    """Camera rotation as a matrix: Rz(yaw) @ Ry(-pitch), NumPy float64."""
+    cz, sz, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(-pitch), math.sin(-pitch)
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    return rz @ ry
+
+
+def test_camera_frame_matches_design_forward():
+    yaw, pitch = 0.7, 0.3
+    forward = _rot(yaw, pitch) @ np.array([1.0, 0, 0])
+    want = [math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), math.sin(pitch)]
+    np.testing.assert_allclose(forward, want, atol=1e-12)
+    q = np.asarray(rewards._camera_quaternion(yaw, pitch), np.float64)
+    w, x, y, z = q
+    qmat = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    np.testing.assert_allclose(qmat, _rot(yaw, pitch), atol=1e-6)
+
+
+def test_rotation_angle_matches_matrix_reference():
+    rng = np.random.default_rng(0)
+    ya, yb = rng.uniform(-4, 4, (2, 200))
+    pa, pb = rng.uniform(-1.0, 1.0, (2, 200))
+    got = np.asarray(jax.jit(rewards.rotation_angle)(ya, pa, yb, pb))
+    want = [math.acos(np.clip((np.trace(_rot(a, p).T @ _rot(b, q)) - 1) / 2, -1, 1))
+            for a, p, b, q in zip(ya, pa, yb, pb)]
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    # Small angles stay precise (acos of a float32 dot would give 0 here).
+    assert float(rewards.rotation_angle(0.0, 0.0, 1e-4, 0.0)) == pytest.approx(1e-4, rel=1e-3)
+
+
+def test_zson_and_psl_differ_exactly_when_pitch_differs():
+    # Same pitch (even non-zero): the rotation angle is the wrapped yaw difference for both.
+    for pitch in (0.0, 30 * DEG, -30 * DEG):
+        z = rewards.angle_to_goal("zson", 0.2, pitch, 0.2 + 100 * DEG, pitch)
+        p = rewards.angle_to_goal("psl", 0.2, pitch, 0.2 + 100 * DEG, pitch)
+        assert float(z) == pytest.approx(100 * DEG, abs=1e-5)
+        assert float(p) == pytest.approx(100 * DEG, abs=1e-5)
+    # Wrap-around: 350 deg apart is 10 deg.
+    assert float(rewards.angle_to_goal("psl", 0.0, 0.0, 350 * DEG, 0.0)) == pytest.approx(10 * DEG, abs=1e-5)
+    # Different pitch, same yaw: ZSON sees the tilt, PSL does not.
+    assert float(rewards.angle_to_goal("zson", 1.0, 30 * DEG, 1.0, 0.0)) == pytest.approx(30 * DEG, abs=1e-5)
+    assert float(rewards.angle_to_goal("psl", 1.0, 30 * DEG, 1.0, 0.0)) == pytest.approx(0.0, abs=1e-6)
+
+
+def _reward(**kw):
+    total, terms = rewards.imagenav_reward(TASK, **kw)
+    return float(total), {k: float(v) for k, v in terms.items()}
+
+
+def test_far_move_terms():
+    # 3 m away, moved 0.25 m closer, not stopping: distance progress and slack only.
+    total, t = _reward(stop=False, distance=3.0, prev_distance=3.25, angle=0.5, prev_angle=0.9)
+    assert t == pytest.approx({"success": 0, "angle_success": 0, "distance": 0.25, "angle": 0, "slack": -0.01})
+    assert total == pytest.approx(0.24)
+    assert tuple(t) == rewards.REWARD_TERMS
+
+
+def test_angle_term_inside_disc_and_on_entry():
+    # Inside the 1 m disc, turning from 90 to 60 deg pays pi/6.
+    _, t = _reward(stop=False, distance=0.8, prev_distance=0.8, angle=60 * DEG, prev_angle=90 * DEG)
+    assert t["angle"] == pytest.approx(30 * DEG, abs=1e-6)
+    # Entering the disc facing 60 deg pays pi - 60 deg (ZSON's ATG fix); leaving costs as much.
+    _, t = _reward(stop=False, distance=0.9, prev_distance=1.15, angle=60 * DEG, prev_angle=60 * DEG)
+    assert t["angle"] == pytest.approx(math.pi - 60 * DEG, abs=1e-6)
+    assert t["distance"] == pytest.approx(0.25)
+    _, t = _reward(stop=False, distance=1.15, prev_distance=0.9, angle=60 * DEG, prev_angle=60 * DEG)
+    assert t["angle"] == pytest.approx(-(math.pi - 60 * DEG), abs=1e-6)
+
+
+def test_success_and_angle_success():
+    # STOP inside 1 m facing 10 deg off: 5 + 5 - 0.01.
+    total, t = _reward(stop=True, distance=0.5, prev_distance=0.5, angle=10 * DEG, prev_angle=10 * DEG)
+    assert (t["success"], t["angle_success"]) == (5.0, 5.0)
+    assert total == pytest.approx(9.99)
+    # Facing 40 deg off: success only.
+    _, t = _reward(stop=True, distance=0.5, prev_distance=0.5, angle=40 * DEG, prev_angle=40 * DEG)
+    assert (t["success"], t["angle_success"]) == (5.0, 0.0)
+    # Close and facing but not stopping: no success terms.
+    _, t = _reward(stop=False, distance=0.5, prev_distance=0.5, angle=0.0, prev_angle=0.0)
+    assert (t["success"], t["angle_success"]) == (0.0, 0.0)
+    # STOP outside the success distance (habitat's strict <): nothing.
+    _, t = _reward(stop=True, distance=1.0, prev_distance=1.0, angle=0.0, prev_angle=0.0)
+    assert (t["success"], t["angle_success"]) == (0.0, 0.0)
+
+
+def test_zson_vs_psl_reward_when_goal_view_looks_down():
+    # Goal view pitched 30 deg down, agent level and facing the goal yaw, STOP at 0.5 m:
+    # ZSON sees 30 deg (> 25): no angle success; PSL: angle success.
+    def r(kind):
+        a = rewards.angle_to_goal(kind, 0.3, 0.0, 0.3, -30 * DEG)
+        return _reward(stop=True, distance=0.5, prev_distance=0.5, angle=a, prev_angle=a)[1]
+    assert r("zson")["angle_success"] == 0.0
+    assert r("psl")["angle_success"] == 5.0
+
+
+def test_vmappable_and_bad_type():
+    n = 8
+    d = np.linspace(0.2, 3.0, n).astype(np.float32)
+    total, terms = jax.vmap(lambda s, x: rewards.imagenav_reward(TASK, s, x, x + 0.1, 0.1, 0.2))(
+        np.ones(n, bool), d)
+    assert total.shape == (n,) and all(v.shape == (n,) for v in terms.values())
+    np.testing.assert_allclose(terms["success"], np.where(d < 1.0, 5.0, 0.0))
+    with pytest.raises(ValueError, match="reward_type"):
+        rewards.angle_to_goal("exact", 0.0, 0.0, 0.0, 0.0)
