@@ -1,0 +1,160 @@
+"""Support bank: label-free dedup vs a sequential NumPy loop, Eq. 3 vs NumPy, files and errors."""
+import doctest
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from psljax import support_bank as sb
+
+
+def sequential_bank(x: np.ndarray, threshold: float, capacity: int, dtype) -> list[int]:
+    """The paper's rule offered one candidate at a time: join iff cos < lambda to every member.
+    Returns the indices of the candidates that joined."""
+    members, joined = [], []
+    for i, v in enumerate(x):
+        v = (v / np.linalg.norm(v)).astype(dtype).astype(np.float64)
+        if len(members) < capacity and all(float(v @ m) < threshold for m in members):
+            members.append(v)
+            joined.append(i)
+    return joined
+
+
+def clustered(n: int, d: int, seed: int) -> np.ndarray:
+    """Low-dimensional points around a few centres, so that many pairs exceed lambda."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(6, d))
+    return (centres[rng.integers(0, 6, n)] + 0.6 * rng.normal(size=(n, d))).astype(np.float32)
+
+
+@pytest.mark.parametrize("capacity,chunk,dtype", [(1000, 64, np.float32), (25, 50, np.float32),
+                                                  (1000, 128, np.float16)])
+def test_dedup_matches_sequential_loop(capacity, chunk, dtype):
+    x = clustered(700, 8, seed=capacity)
+    joined = sequential_bank(x, 0.8, capacity, dtype)
+    want = x[joined] / np.linalg.norm(x[joined], axis=1, keepdims=True)
+    bank = sb.build_support_bank(x, threshold=0.8, capacity=capacity, dtype=dtype, chunk_size=chunk)
+    got = bank.members.astype(np.float64)
+    assert 5 < len(joined) < 700 and (capacity > len(joined) or len(joined) == capacity)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, atol=1e-6 if dtype == np.float32 else 1e-3)
+    assert int(bank.mask.sum()) == int(bank.count) == len(joined)
+    assert not np.any(np.asarray(bank.embeddings[len(joined):], np.float32))
+    off = got @ got.T - 2 * np.eye(len(got))
+    assert off.max() < 0.8
+
+
+def test_adding_in_two_calls_equals_one():
+    x = clustered(300, 8, seed=3)
+    whole = sb.build_support_bank(x, capacity=500, dtype=np.float32, chunk_size=32)
+    part = sb.build_support_bank(x[:130], capacity=500, dtype=np.float32, chunk_size=32)
+    part = sb.add_to_bank(part, x[130:], chunk_size=32)
+    np.testing.assert_array_equal(whole.members, part.members)
+
+
+def test_bad_candidates_rejected():
+    bank = sb.empty_bank(10, 4)
+    with pytest.raises(ValueError, match="non-finite"):
+        sb.add_to_bank(bank, np.array([[1.0, 0, 0, 0], [np.nan, 0, 0, 0]]))
+    with pytest.raises(ValueError, match=r"\(N, 4\)"):
+        sb.add_to_bank(bank, np.ones((3, 5)))
+    with pytest.raises(ValueError, match="all-zero"):
+        sb.add_to_bank(bank, np.zeros((1, 4)))
+    with pytest.raises(ValueError, match="threshold"):
+        sb.empty_bank(10, 4, threshold=1.5)
+
+
+def numpy_expansion(q: np.ndarray, bank: np.ndarray, tau: float, mask: np.ndarray) -> np.ndarray:
+    out = np.zeros(q.shape[:-1] + (bank.shape[1],))
+    for idx in np.ndindex(q.shape[:-1]):
+        z = q[idx] / np.linalg.norm(q[idx])
+        logits = np.array([tau * z @ v / np.linalg.norm(v) if m else -np.inf for v, m in zip(bank, mask)])
+        w = np.exp(logits - logits.max())
+        out[idx] = (w / w.sum()) @ bank
+    return out
+
+
+@pytest.mark.parametrize("chunk", [None, 7, 16])
+def test_semantic_expansion_matches_numpy(chunk):
+    rng = np.random.default_rng(1)
+    bank = rng.normal(size=(40, 16))
+    mask = rng.random(40) < 0.7
+    bank[~mask] *= 50.0  # padding rows must get no weight whatever they hold
+    q = rng.normal(size=(2, 3, 16))
+    got = sb.semantic_expansion(jnp.asarray(q, jnp.float32), jnp.asarray(bank, jnp.float32), 10.0,
+                                jnp.asarray(mask), chunk_size=chunk)
+    assert got.shape == (2, 3, 16)
+    np.testing.assert_allclose(got, numpy_expansion(q, bank, 10.0, mask), rtol=1e-4, atol=1e-5)
+
+
+def test_semantic_expansion_float16_bank_and_doc_example():
+    rng = np.random.default_rng(2)
+    bank = rng.normal(size=(64, 32))
+    bank /= np.linalg.norm(bank, axis=1, keepdims=True)
+    q = rng.normal(size=(5, 32))
+    got = sb.semantic_expansion(jnp.asarray(q, jnp.float32), jnp.asarray(bank, jnp.float16), 100.0,
+                                chunk_size=24)
+    np.testing.assert_allclose(got, numpy_expansion(q, bank, 100.0, np.ones(64, bool)), atol=2e-2)
+    assert doctest.testmod(sb).failed == 0
+
+
+def test_all_masked_is_nan_inside_and_error_at_boundary():
+    bank = sb.empty_bank(8, 4, dtype=jnp.float32)
+    z = sb.semantic_expansion(jnp.ones((4,)), bank.embeddings, 100.0, bank.mask)
+    assert np.all(np.isnan(z))
+    with pytest.raises(ValueError, match="empty"):
+        sb.retrieve_goal(bank, np.ones(4), 100.0)
+
+
+def test_nearest_neighbour_and_retrieve_goal():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(30, 8)).astype(np.float32)
+    bank = sb.build_support_bank(x, threshold=0.99, capacity=40, dtype=np.float32)
+    q = rng.normal(size=(6, 8)).astype(np.float32)
+    mem = bank.members
+    cos = (q / np.linalg.norm(q, axis=1, keepdims=True)) @ mem.T
+    np.testing.assert_allclose(sb.retrieve_goal(bank, q, 100.0, nearest=True), mem[cos.argmax(1)], atol=1e-6)
+    nn = sb.nearest_neighbour(jnp.asarray(q), bank.embeddings, bank.mask)
+    np.testing.assert_allclose(nn, mem[cos.argmax(1)], atol=1e-6)
+    z = np.asarray(sb.retrieve_goal(bank, q, 30.0, chunk_size=16))
+    want = numpy_expansion(q, mem, 30.0, np.ones(len(mem), bool))
+    np.testing.assert_allclose(z, want / np.linalg.norm(want, axis=1, keepdims=True), atol=1e-5)
+    with pytest.raises(ValueError, match="query dim 5"):
+        sb.retrieve_goal(bank, np.ones((2, 5)), 100.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        sb.retrieve_goal(bank, np.full((8,), np.inf), 100.0)
+
+
+def test_file_round_trip_and_checks(tmp_path):
+    bank = sb.build_support_bank(clustered(200, 8, seed=5), capacity=300, clip_id="RN50/random")
+    path = str(tmp_path / sb.SUPPORT_BANK_FILE)
+    sb.save_support_bank(bank, path)
+    back = sb.load_support_bank(path, clip_id="RN50/random")
+    assert back.capacity == 300 and back.threshold == bank.threshold and back.clip_id == "RN50/random"
+    assert back.embeddings.dtype == jnp.float16
+    np.testing.assert_array_equal(back.embeddings, bank.embeddings)
+    np.testing.assert_array_equal(back.mask, bank.mask)
+
+    with pytest.raises(ValueError, match="'RN50/random'.*'ViT-B-32/openai'"):
+        sb.load_support_bank(path, clip_id="ViT-B-32/openai")
+    with pytest.raises(ValueError, match="does not exist"):
+        sb.load_support_bank(str(tmp_path / "none.npz"))
+
+    raw = open(path, "rb").read()
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="unreadable or incomplete"):
+        sb.load_support_bank(str(cut))
+
+    with np.load(path) as f:
+        fields = dict(f)
+    fields["members"] = fields["members"].copy()
+    fields["members"][3, 2] += 1.0
+    np.savez(tmp_path / "tampered.npz", **fields)
+    with pytest.raises(ValueError, match="corrupt"):
+        sb.load_support_bank(str(tmp_path / "tampered.npz"))
+
+
+def test_benchmark_runs_small():
+    rows = sb.benchmark(num_bank=500, dim=16, batch_sizes=(3,), chunk_size=128, repeats=1)
+    assert rows[0]["batch"] == 3 and rows[0]["queries_per_s"] > 0 and rows[0]["bank_gb_per_s"] > 0
