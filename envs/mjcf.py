@@ -4,9 +4,10 @@ Geom groups: 0 visual primitives (`prim_{i}`, i = index in `scene.primitives`, n
 1 floor and ceiling planes, 3 collision proxies (`proxy_{j}`), 5 the agent (never rendered).
 
 Collision proxies are what the agent collides with (MJX 3.17 has no cylinder-box collision, and
-few simple geoms keep MJX fast): one yawed box per object, its footprint (the union of its
-primitives that reach into the agent's height band, in the object's own frame), plus one box per
-structure primitive (walls) that reaches into the band. Every proxy spans z in [0, agent height],
+few simple geoms keep MJX fast): the footprint rectangles of `envs.geodesic.footprint_boxes` (one
+yawed box per object: the union of its primitives whose bottom is below the agent's top, in the
+object's own frame; one per such structure primitive), so MJX and the occupancy grid agree on
+what blocks. Every proxy spans z in [0, agent height],
 so for the vertical agent capsule the MJX contact distance equals the planar distance between the
 agent's centre circle and the proxy rectangle: a 2-D obstacle map of the house.
 
@@ -21,12 +22,14 @@ import mujoco
 import numpy as np
 
 from envs.config import AgentConfig
-from envs.scene import STRUCTURE, Primitive, Scene
+from envs.geodesic import footprint_boxes
+from envs.scene import Primitive, Scene
 
 GROUP_VISUAL, GROUP_PLANES, GROUP_PROXY, GROUP_AGENT = 0, 1, 3, 5
 AGENT_BITS = 'contype="1" conaffinity="2"'
 PROXY_BITS = 'contype="2" conaffinity="1"'
 VISUAL_BITS = 'contype="0" conaffinity="0"'
+PROXY_COLOR = (0.5, 0.5, 0.5)
 PLANE_MARGIN = 1.0  # m by which floor and ceiling planes overhang the house bounds
 
 
@@ -58,57 +61,16 @@ def _check_primitive(scene: Scene, i: int, p: Primitive) -> None:
                          f"{p.kind} uses must be > 0")
 
 
-def _footprint_local(p: Primitive, origin: np.ndarray, yaw: float) -> np.ndarray:
-    """Planar points (N, 2) whose bounding box is p's footprint in the frame (origin, yaw)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    to_local = np.array([[c, s], [-s, c]])
-    centre = to_local @ (np.asarray(p.pos[:2], np.float64) - origin)
-    if p.kind == "box":
-        cp, sp = math.cos(p.yaw - yaw), math.sin(p.yaw - yaw)
-        hx, hy = p.size[0], p.size[1]
-        corners = np.array([[hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy]])
-        return centre + corners @ np.array([[cp, sp], [-sp, cp]])
-    r = p.size[0]  # vertical cylinder, capsule or sphere: a disc of radius size[0]
-    return centre + np.array([[r, r], [-r, -r]])
-
-
-def _z_range(p: Primitive) -> tuple[float, float]:
-    half = {"box": p.size[2], "cylinder": p.size[1], "sphere": p.size[0], "capsule": p.size[0] + p.size[1]}
-    return p.pos[2] - half[p.kind], p.pos[2] + half[p.kind]
-
-
-def _in_band(p: Primitive, agent: AgentConfig) -> bool:
-    lo, hi = _z_range(p)
-    return hi > 0.0 and lo < agent.height
-
-
-def _proxy(prims: list[Primitive], origin, yaw: float, agent: AgentConfig, object_id: int) -> Primitive:
-    origin = np.asarray(origin[:2], np.float64)
-    pts = np.concatenate([_footprint_local(p, origin, yaw) for p in prims])
-    lo, hi = pts.min(0), pts.max(0)
-    c, s = math.cos(yaw), math.sin(yaw)
-    mid = (lo + hi) / 2
-    centre = origin + np.array([c * mid[0] - s * mid[1], s * mid[0] + c * mid[1]])
-    half = (hi - lo) / 2
-    return Primitive(kind="box", pos=(float(centre[0]), float(centre[1]), agent.height / 2), yaw=float(yaw),
-                     size=(float(half[0]), float(half[1]), agent.height / 2), color=(0.5, 0.5, 0.5),
-                     material=prims[0].material, object_id=object_id)
-
-
 def collision_proxies(scene: Scene, agent: AgentConfig = AgentConfig()) -> tuple[Primitive, ...]:
-    """The boxes the agent collides with: structure primitives first, then one per object.
-
-    Only primitives whose z range overlaps (0, agent.height) count. Each proxy is a `Primitive`
-    of kind box, spanning z in [0, agent.height]; its `object_id` names the object (or STRUCTURE).
-    This is the single source of truth for obstacles (MJX, occupancy grids, tests).
-    """
-    proxies = [_proxy([p], p.pos, p.yaw if p.kind == "box" else 0.0, agent, STRUCTURE)
-               for p in scene.structure if _in_band(p, agent)]
-    for obj in scene.objects:
-        prims = [p for p in obj.primitives if _in_band(p, agent)]
-        if prims:
-            proxies.append(_proxy(prims, obj.position, obj.yaw, agent, obj.object_id))
-    return tuple(proxies)
+    """The boxes the agent collides with: `envs.geodesic.footprint_boxes` (structure first, then
+    one per object; the same rectangles the occupancy grid uses) as box Primitives spanning z in
+    [0, agent.height]; `object_id` names the owning object (or STRUCTURE)."""
+    boxes, owner = footprint_boxes(scene, agent.height)
+    half_h = agent.height / 2
+    return tuple(
+        Primitive(kind="box", pos=(float(cx), float(cy), half_h), yaw=float(yaw),
+                  size=(float(hx), float(hy), half_h), color=PROXY_COLOR, material="stone", object_id=int(o))
+        for (cx, cy, hx, hy, yaw), o in zip(boxes, owner))
 
 
 def agent_xml(agent: AgentConfig = AgentConfig()) -> str:
