@@ -73,25 +73,31 @@ def collision_proxies(scene: Scene, agent: AgentConfig = AgentConfig()) -> tuple
         for (cx, cy, hx, hy, yaw), o in zip(boxes, owner))
 
 
-def agent_xml(agent: AgentConfig = AgentConfig()) -> str:
-    """The agent body: slide x, slide y, hinge z, and a vertical capsule of radius `agent.radius`
-    and total height `agent.height` standing on z = 0 (group 5). qpos = (x, y, yaw)."""
-    half = agent.height / 2 - agent.radius
+def agent_xml(agent: AgentConfig = AgentConfig(), collider: str = "capsule", clearance: float = 0.0) -> str:
+    """The agent body: slide x, slide y, hinge z (qpos = (x, y, yaw)) and one group-5 geom named
+    `agent_geom` standing on z = 0: a vertical capsule of radius `agent.radius` and total height
+    `agent.height`, or (collider="sphere") a sphere of that radius at half the height. Against
+    proxies spanning [0, agent.height] both give the same contacts: the planar disc test.
+    `clearance` (m) inflates the radius."""
+    r, mid = agent.radius + clearance, agent.height / 2
+    shape = {"capsule": f'type="capsule" size="{_floats((r, mid - r))}"', "sphere": f'type="sphere" size="{r:.9g}"'}
+    if collider not in shape:
+        raise ValueError(f"agent collider = {collider!r}: must be one of {tuple(shape)}")
     return (f'<body name="agent" pos="0 0 0">'
             f'<joint name="agent_x" type="slide" axis="1 0 0"/>'
             f'<joint name="agent_y" type="slide" axis="0 1 0"/>'
             f'<joint name="agent_yaw" type="hinge" axis="0 0 1"/>'
-            f'<geom name="agent_capsule" type="capsule" size="{_floats((agent.radius, half))}" '
-            f'pos="0 0 {agent.height / 2:.9g}" rgba="1 0 0 1" group="{GROUP_AGENT}" {AGENT_BITS}/>'
+            f'<geom name="agent_geom" {shape[collider]} pos="0 0 {mid:.9g}" rgba="1 0 0 1" '
+            f'group="{GROUP_AGENT}" {AGENT_BITS}/>'
             f'</body>')
 
 
-def mjcf_document(model_name: str, world_geoms: list[str], agent: AgentConfig = AgentConfig()) -> str:
-    """Wrap world geoms and the agent into a whole MJCF (with the dummy material mjx.ray needs)."""
+def mjcf_document(model_name: str, world_geoms: list[str], agent_body: str) -> str:
+    """Wrap world geoms and the agent body into a whole MJCF (with the dummy material mjx.ray needs)."""
     return "\n".join([
         f'<mujoco model="{model_name}">',
         '<asset><material name="dummy" rgba="1 1 1 1"/></asset>',
-        '<worldbody>', *world_geoms, agent_xml(agent), '</worldbody>',
+        '<worldbody>', *world_geoms, agent_body, '</worldbody>',
         '</mujoco>',
     ])
 
@@ -127,6 +133,6 @@ def scene_to_mjcf(scene: Scene, agent: AgentConfig = AgentConfig()) -> str:
     ]
     geoms += [_geom_xml(f"proxy_{j}", p, GROUP_PROXY, PROXY_BITS)
               for j, p in enumerate(collision_proxies(scene, agent))]
-    xml = mjcf_document(f"house_{scene.seed}", geoms, agent)
+    xml = mjcf_document(f"house_{scene.seed}", geoms, agent_xml(agent))
     load_mjcf(xml, f"scene {scene.seed}")
     return xml
