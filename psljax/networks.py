@@ -1,0 +1,290 @@
+"""PSL and baseline navigation agents (paper Sec. 4.2), pure-functional Flax linen.
+
+One `NavAgent` serves four agent kinds, chosen by `AgentConfig.kind`:
+  psl            z_O = enc(rgb); z_SP = SPM(z_S ⊕ z_G); core input z_SP ⊕ z_O ⊕ emb(a_{t-1})
+  zson           core input z_O ⊕ z_G ⊕ emb(a_{t-1})         (no CLIP observation, no SPM)
+  semantic_only  core input z_S ⊕ z_G ⊕ emb(a_{t-1})         (two frozen CLIP towers)
+  layout_only    core input enc(sobel(rgb)) ⊕ enc_g(sobel(goal_rgb)) ⊕ emb(a_{t-1})
+z_S, the frozen CLIP embedding of the observation, is an *input* (computed outside with the
+frozen CLIP params, never trained), so the agent's params hold only trainable weights.
+
+Every call takes inputs with leading (T, B) axes: the encoders run on the flattened T*B frames
+and only the recurrent core is scanned over T. A rollout step is the T = 1 case, so the rollout
+and the PPO update share one code path.
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+N_ACTIONS = 6  # STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN
+AGENT_KINDS = ("psl", "zson", "semantic_only", "layout_only")
+# Which observation inputs each kind reads (besides prev_action / first).
+KIND_INPUTS = {
+    "psl": ("rgb", "z_s", "goal"),
+    "zson": ("rgb", "goal"),
+    "semantic_only": ("z_s", "goal"),
+    "layout_only": ("rgb", "goal_rgb"),
+}
+
+
+# ----------------------------------------------------------------------------- ResNet (GroupNorm)
+class BasicBlock(nn.Module):
+    """Two 3x3 convs with a residual connection (ResNet-18 block)."""
+
+    filters: int
+    strides: int = 1
+    groups: int = 16
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        conv = partial(nn.Conv, use_bias=False, dtype=self.dtype)
+        norm = partial(nn.GroupNorm, num_groups=self.groups, dtype=self.dtype)
+        y = nn.relu(norm()(conv(self.filters, (3, 3), self.strides)(x)))
+        y = norm(scale_init=nn.initializers.zeros)(conv(self.filters, (3, 3))(y))
+        if x.shape[-1] != self.filters or self.strides != 1:
+            x = norm()(conv(self.filters, (1, 1), self.strides)(x))
+        return nn.relu(x + y)
+
+
+class BottleneckBlock(nn.Module):
+    """1x1 -> 3x3 -> 1x1 (x4) convs with a residual connection (ResNet-50 block)."""
+
+    filters: int
+    strides: int = 1
+    groups: int = 16
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        conv = partial(nn.Conv, use_bias=False, dtype=self.dtype)
+        norm = partial(nn.GroupNorm, num_groups=self.groups, dtype=self.dtype)
+        y = nn.relu(norm()(conv(self.filters, (1, 1))(x)))
+        y = nn.relu(norm()(conv(self.filters, (3, 3), self.strides)(y)))
+        y = norm(scale_init=nn.initializers.zeros)(conv(4 * self.filters, (1, 1))(y))
+        if x.shape[-1] != 4 * self.filters or self.strides != 1:
+            x = norm()(conv(4 * self.filters, (1, 1), self.strides)(x))
+        return nn.relu(x + y)
+
+
+class ResNet(nn.Module):
+    """GroupNorm ResNet: (N, H, W, C) -> (N, C_out) global-average-pooled features.
+
+    Stage i has `stage_sizes[i]` blocks of width `width * 2**i` (x4 for bottlenecks); the stem is
+    a stride-2 3x3 conv followed by a stride-2 max pool, as in ResNet but with a 3x3 kernel since
+    our frames are small (32-128 px).
+    """
+
+    stage_sizes: Sequence[int]
+    block: type = BasicBlock
+    width: int = 32
+    groups: int = 16
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.Conv(self.width, (3, 3), 2, use_bias=False, dtype=self.dtype)(x.astype(self.dtype))
+        x = nn.relu(nn.GroupNorm(num_groups=self.groups, dtype=self.dtype)(x))
+        x = nn.max_pool(x, (3, 3), (2, 2), padding="SAME")
+        for i, n_blocks in enumerate(self.stage_sizes):
+            for j in range(n_blocks):
+                x = self.block(self.width * 2**i, strides=2 if i > 0 and j == 0 else 1,
+                               groups=self.groups, dtype=self.dtype)(x)
+        return jnp.mean(x, axis=(1, 2)).astype(jnp.float32)
+
+
+ResNet9 = partial(ResNet, stage_sizes=(1, 1, 1, 1), block=BasicBlock)
+ResNet18 = partial(ResNet, stage_sizes=(2, 2, 2, 2), block=BasicBlock)
+ResNet50 = partial(ResNet, stage_sizes=(3, 4, 6, 3), block=BottleneckBlock)
+RESNETS = {"resnet9": ResNet9, "resnet18": ResNet18, "resnet50": ResNet50}
+
+
+def sobel(rgb: jax.Array) -> jax.Array:
+    """Gradient-magnitude image of (N, H, W, 3) frames -> (N, H, W, 1): the layout-only agent's
+    input (paper Sec. 3), edges and contours with colour and texture removed."""
+    gray = jnp.mean(rgb, axis=-1, keepdims=True)
+    kx = jnp.array([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]], rgb.dtype)[:, :, None, None]
+    dn = ("NHWC", "HWIO", "NHWC")
+    pad = jnp.pad(gray, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
+    gx = jax.lax.conv_general_dilated(pad, kx, (1, 1), "VALID", dimension_numbers=dn)
+    gy = jax.lax.conv_general_dilated(pad, jnp.swapaxes(kx, 0, 1), (1, 1), "VALID", dimension_numbers=dn)
+    return jnp.sqrt(gx**2 + gy**2 + 1e-12)
+
+
+class ObservationEncoder(nn.Module):
+    """Learnable image encoder: resize to `image_size`, ResNet, Linear -> `out_dim` (z_O), ReLU.
+
+    rgb (N, H, W, C) in [0, 1] -> (N, out_dim). Inputs are normalised per channel to mean 0.5.
+    """
+
+    arch: str = "resnet9"
+    width: int = 16
+    groups: int = 8
+    image_size: int = 64
+    out_dim: int = 128
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, rgb):
+        if rgb.shape[1:3] != (self.image_size, self.image_size):
+            rgb = jax.image.resize(rgb, (rgb.shape[0], self.image_size, self.image_size, rgb.shape[-1]),
+                                   "bilinear")
+        x = RESNETS[self.arch](width=self.width, groups=self.groups, dtype=self.dtype)((rgb - 0.5) / 0.25)
+        return nn.relu(nn.Dense(self.out_dim)(x))
+
+
+class MLP(nn.Module):
+    """Linear -> ReLU for each hidden size, then a final Linear (no activation): the SPM."""
+
+    hidden: Sequence[int]
+    out_dim: int
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = nn.relu(nn.Dense(h)(x))
+        return nn.Dense(self.out_dim)(x)
+
+
+# ----------------------------------------------------------------------------- recurrent core
+def initial_carry(core: str, hidden: int, layers: int, batch: int):
+    """Zero recurrent state: a tuple over layers of (c, h) (LSTM) or h (GRU), each (batch, hidden)."""
+    z = jnp.zeros((batch, hidden), jnp.float32)
+    return tuple((z, z) if core == "lstm" else z for _ in range(layers))
+
+
+class RecurrentStep(nn.Module):
+    """One step of a stacked LSTM/GRU. The state of env b is zeroed where first[b] (a new episode
+    starts): h <- where(first, 0, h) before the cell runs."""
+
+    core: str = "lstm"
+    hidden: int = 512
+
+    @nn.compact
+    def __call__(self, carry, inputs):
+        x, first = inputs
+        cell = nn.OptimizedLSTMCell if self.core == "lstm" else nn.GRUCell
+        new = []
+        for i, c in enumerate(carry):
+            c = jax.tree.map(lambda h: jnp.where(first[:, None], jnp.zeros_like(h), h), c)
+            c, x = cell(features=self.hidden, name=f"layer{i}")(c, x)
+            new.append(c)
+        return tuple(new), x
+
+
+# ----------------------------------------------------------------------------- the agent
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Architecture of a NavAgent (hashable; built from config.agent by `agent_config`)."""
+
+    kind: str = "psl"
+    encoder: str = "resnet9"
+    encoder_width: int = 16
+    encoder_groups: int = 8
+    encoder_size: int = 64
+    embed_dim: int = 128            # z_O
+    spm_hidden: tuple = (1024,)
+    spm_out: int = 1024             # z_SP; paper ablation best of {256, 1024, 2048}
+    action_embed: int = 32
+    core: str = "lstm"
+    core_hidden: int = 512
+    core_layers: int = 2
+    dtype: str = "float32"          # encoder activations; "bfloat16" on accelerators
+
+    def __post_init__(self):
+        checks = [
+            ("kind", self.kind in AGENT_KINDS, f"one of {AGENT_KINDS}"),
+            ("encoder", self.encoder in RESNETS, f"one of {tuple(RESNETS)}"),
+            ("core", self.core in ("lstm", "gru"), "'lstm' or 'gru'"),
+            ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
+            ("encoder_width", self.encoder_width % self.encoder_groups == 0,
+             f"a multiple of encoder_groups={self.encoder_groups}"),
+        ]
+        for name in ("encoder_size", "embed_dim", "spm_out", "action_embed", "core_hidden", "core_layers"):
+            checks.append((name, int(getattr(self, name)) > 0, "> 0"))
+        for name, ok, want in checks:
+            if not ok:
+                raise ValueError(f"agent.{name} = {getattr(self, name)!r}: must be {want}")
+
+    @property
+    def inputs(self) -> tuple:
+        return KIND_INPUTS[self.kind]
+
+
+def agent_config(cfg) -> AgentConfig:
+    """AgentConfig from a mapping (e.g. config.agent); unknown keys are an error naming them."""
+    d = dict(cfg)
+    names = {f.name for f in dataclasses.fields(AgentConfig)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"agent: unknown keys {unknown}; valid keys are {sorted(names)}")
+    if "spm_hidden" in d:
+        d["spm_hidden"] = tuple(int(h) for h in d["spm_hidden"])
+    return AgentConfig(**d)
+
+
+class NavAgent(nn.Module):
+    """Actor-critic navigation agent.
+
+    __call__(obs, carry) with obs a dict of (T, B, ...) arrays:
+      rgb (T, B, H, W, 3) in [0, 1]     (psl, zson, layout_only)
+      z_s (T, B, D) frozen CLIP embedding of rgb   (psl, semantic_only)
+      goal (T, B, D) CLIP goal embedding           (psl, zson, semantic_only)
+      goal_rgb (T, B, H, W, 3) goal image          (layout_only)
+      prev_action (T, B) int32, first (T, B) bool (obs_t starts an episode: state and prev action
+      are reset; the start token N_ACTIONS stands for "no previous action")
+    returns (carry, logits (T, B, N_ACTIONS) float32, value (T, B) float32).
+    """
+
+    cfg: AgentConfig
+
+    def _encoder(self, name):
+        c = self.cfg
+        return ObservationEncoder(c.encoder, c.encoder_width, c.encoder_groups, c.encoder_size,
+                                  c.embed_dim, jnp.dtype(c.dtype), name=name)
+
+    @nn.compact
+    def __call__(self, obs, carry):
+        c = self.cfg
+        first = obs["first"]
+        t, b = first.shape
+        flat = lambda x: x.reshape((t * b,) + x.shape[2:])  # noqa: E731
+        goal = flat(obs["goal"]) if "goal" in c.inputs else None
+        if c.kind == "psl":
+            z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate([flat(obs["z_s"]), goal], -1))
+            feats = [z_sp, self._encoder("encoder")(flat(obs["rgb"]))]
+        elif c.kind == "zson":
+            feats = [self._encoder("encoder")(flat(obs["rgb"])), goal]
+        elif c.kind == "semantic_only":
+            feats = [flat(obs["z_s"]), goal]
+        else:
+            feats = [self._encoder("encoder")(sobel(flat(obs["rgb"]))),
+                     self._encoder("goal_encoder")(sobel(flat(obs["goal_rgb"])))]
+        prev = jnp.where(first, N_ACTIONS, obs["prev_action"])
+        feats.append(nn.Embed(N_ACTIONS + 1, c.action_embed, name="prev_action")(flat(prev)))
+        x = jnp.concatenate([f.astype(jnp.float32) for f in feats], -1).reshape(t, b, -1)
+        core = nn.scan(RecurrentStep, variable_broadcast="params", split_rngs={"params": False},
+                       in_axes=0, out_axes=0)(c.core, c.core_hidden, name="core")
+        carry, s = core(carry, (x, first))
+        logits = nn.Dense(N_ACTIONS, kernel_init=nn.initializers.orthogonal(0.01), name="actor")(s)
+        value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="critic")(s)[..., 0]
+        return carry, logits, value
+
+    def initial_carry(self, batch: int):
+        """Zero recurrent state for `batch` environments."""
+        return initial_carry(self.cfg.core, self.cfg.core_hidden, self.cfg.core_layers, batch)
+
+
+def dummy_obs(cfg: AgentConfig, batch: int, image_hw: tuple, goal_dim: int, clip_dim: int) -> dict:
+    """Zero inputs of the right shapes (T = 1) for `NavAgent.init`."""
+    obs = {"prev_action": jnp.zeros((1, batch), jnp.int32), "first": jnp.ones((1, batch), bool)}
+    shapes = {"rgb": image_hw + (3,), "goal_rgb": image_hw + (3,), "goal": (goal_dim,), "z_s": (clip_dim,)}
+    for k in cfg.inputs:
+        obs[k] = jnp.zeros((1, batch) + shapes[k], jnp.float32)
+    return obs

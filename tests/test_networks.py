@@ -1,0 +1,161 @@
+"""NavAgent (all four kinds), ResNet presets, Sobel, recurrent resets and observation augmentation."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.ndimage
+import torch
+import torchvision.transforms.functional as TF
+
+from psljax import augment, networks
+
+T, B, HW, D = 5, 3, 16, 12
+SMALL = dict(encoder_width=8, encoder_groups=4, encoder_size=16, embed_dim=16, spm_hidden=(24,), spm_out=20,
+             action_embed=8, core_hidden=16)
+
+
+def make_obs(cfg, key, t=T, b=B):
+    ks = jax.random.split(key, 6)
+    obs = {"prev_action": jax.random.randint(ks[0], (t, b), 0, networks.N_ACTIONS),
+           "first": jax.random.bernoulli(ks[1], 0.3, (t, b)).at[0].set(True)}
+    full = {"rgb": jax.random.uniform(ks[2], (t, b, HW, HW, 3)), "goal_rgb": jax.random.uniform(ks[3], (t, b, HW, HW, 3)),
+            "goal": jax.random.normal(ks[4], (t, b, D)), "z_s": jax.random.normal(ks[5], (t, b, D))}
+    obs.update({k: full[k] for k in cfg.inputs})
+    return obs
+
+
+@pytest.fixture(scope="module", params=["lstm", "gru"])
+def psl(request):
+    cfg = networks.AgentConfig(kind="psl", core=request.param, **SMALL)
+    agent = networks.NavAgent(cfg)
+    obs = make_obs(cfg, jax.random.key(1))
+    params = jax.jit(agent.init)(jax.random.key(0), obs, agent.initial_carry(B))
+    return cfg, agent, jax.jit(agent.apply), params, obs
+
+
+def test_sequence_equals_step_by_step(psl):
+    """One call over T steps == T calls of one step threading the carry (the rollout's path)."""
+    _, agent, apply, params, obs = psl
+    _, logits, value = apply(params, obs, agent.initial_carry(B))
+    carry = agent.initial_carry(B)
+    for t in range(T):
+        carry, lt, vt = apply(params, jax.tree.map(lambda a: a[t:t + 1], obs), carry)
+        np.testing.assert_allclose(lt[0], logits[t], atol=1e-5)
+        np.testing.assert_allclose(vt[0], value[t], atol=1e-5)
+
+
+def test_first_resets_state_and_previous_action(psl):
+    """Where first[t, b], outputs from t on equal a fresh run started at t with zero state, whatever
+    came before and whatever prev_action says at t (the start token replaces it)."""
+    _, agent, apply, params, obs = psl
+    obs = dict(obs, first=jnp.zeros((T, B), bool).at[0].set(True).at[2, 1].set(True))
+    garbage = jax.tree.map(lambda h: h + 3.0, agent.initial_carry(B))
+    _, logits, value = apply(params, obs, garbage)
+    fresh = jax.tree.map(lambda a: a[2:], obs)
+    fresh["prev_action"] = fresh["prev_action"].at[0].set((obs["prev_action"][2] + 1) % networks.N_ACTIONS)
+    _, l2, v2 = apply(params, fresh, agent.initial_carry(B))
+    np.testing.assert_allclose(logits[2:, 1], l2[:, 1], atol=1e-5)
+    np.testing.assert_allclose(value[2:, 1], v2[:, 1], atol=1e-5)
+    # env 0 is not reset at t=2: its history matters
+    assert not np.allclose(logits[2:, 0], l2[:, 0], atol=1e-4)
+
+
+def test_envs_are_independent(psl):
+    """GroupNorm (no batch statistics): env b's outputs do not depend on the other envs."""
+    _, agent, apply, params, obs = psl
+    _, logits, _ = apply(params, obs, agent.initial_carry(B))
+    one = jax.tree.map(lambda a: a[:, 1:2], obs)
+    _, l1, _ = apply(params, one, agent.initial_carry(1))
+    np.testing.assert_allclose(l1[:, 0], logits[:, 1], atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", networks.AGENT_KINDS)
+def test_kinds_read_exactly_their_inputs(kind):
+    """Each kind's outputs move with the inputs it should read and ignore the others."""
+    cfg = networks.AgentConfig(kind=kind, **SMALL)
+    agent = networks.NavAgent(cfg)
+    full = make_obs(dataclasses.replace(cfg, kind="psl"), jax.random.key(2))
+    full["goal_rgb"] = jax.random.uniform(jax.random.key(3), full["rgb"].shape)
+    params = jax.jit(agent.init)(jax.random.key(0), full, agent.initial_carry(B))
+    apply = jax.jit(agent.apply)
+    base = apply(params, full, agent.initial_carry(B))[1]
+    for k in ("rgb", "z_s", "goal", "goal_rgb"):
+        moved = apply(params, dict(full, **{k: full[k] * 0.5 + 0.2}), agent.initial_carry(B))[1]
+        assert (not np.allclose(moved, base, atol=1e-6)) == (k in cfg.inputs), (kind, k)
+    names = set(params["params"])
+    assert ("spm" in names) == (kind == "psl")
+    assert ("encoder" in names) == (kind != "semantic_only")
+    assert ("goal_encoder" in names) == (kind == "layout_only")
+
+
+def test_spm_and_core_shapes_follow_config():
+    cfg = networks.AgentConfig(kind="psl", **dict(SMALL, spm_hidden=(32, 24), spm_out=10, core_layers=3))
+    agent = networks.NavAgent(cfg)
+    obs = make_obs(cfg, jax.random.key(4), t=1)
+    params = jax.eval_shape(agent.init, jax.random.key(0), obs, agent.initial_carry(B))["params"]
+    spm = params["spm"]
+    assert spm["Dense_0"]["kernel"].shape == (2 * D, 32)
+    assert spm["Dense_2"]["kernel"].shape == (24, 10)
+    assert set(params["core"]) == {"layer0", "layer1", "layer2"}
+    assert params["prev_action"]["embedding"].shape == (networks.N_ACTIONS + 1, 8)
+
+
+@pytest.mark.parametrize("arch,dim", [("resnet9", 8 * 8), ("resnet18", 8 * 8), ("resnet50", 4 * 8 * 8)])
+def test_resnet_presets(arch, dim):
+    net = networks.RESNETS[arch](width=8, groups=4)
+    x = jax.ShapeDtypeStruct((2, 32, 32, 3), jnp.float32)
+    params = jax.eval_shape(net.init, jax.random.key(1), x)  # shapes only: no compilation
+    assert jax.eval_shape(net.apply, params, x).shape == (2, dim)
+    n_conv = sum(1 for leaf in jax.tree.leaves(params) if leaf.ndim == 4)
+    # stem + 2 (3 for bottlenecks) per block + a projection where width or stride changes
+    assert n_conv == {"resnet9": 1 + 8 + 3, "resnet18": 1 + 16 + 3, "resnet50": 1 + 48 + 4}[arch]
+
+
+def test_sobel_matches_scipy():
+    rgb = np.random.default_rng(0).uniform(size=(2, 9, 11, 3)).astype(np.float32)
+    gray = rgb.mean(-1)
+    gx = np.stack([scipy.ndimage.sobel(g, axis=1, mode="nearest") for g in gray])
+    gy = np.stack([scipy.ndimage.sobel(g, axis=0, mode="nearest") for g in gray])
+    np.testing.assert_allclose(networks.sobel(jnp.asarray(rgb))[..., 0], np.hypot(gx, gy), atol=1e-4)
+
+
+def test_bad_agent_config_names_the_field():
+    with pytest.raises(ValueError, match="agent.kind"):
+        networks.AgentConfig(kind="nope")
+    with pytest.raises(ValueError, match="agent: unknown keys \\['coer'\\]"):
+        networks.agent_config({"coer": "gru"})
+    with pytest.raises(ValueError, match="agent.encoder_width"):
+        networks.AgentConfig(encoder_width=12, encoder_groups=8)
+
+
+# ----------------------------------------------------------------------------- augmentation
+def test_adjust_matches_torchvision():
+    rgb = np.random.default_rng(1).uniform(size=(10, 12, 3)).astype(np.float32)
+    b, c, s = 1.2, 0.75, 1.3
+    t = torch.from_numpy(rgb).permute(2, 0, 1)
+    ref = TF.adjust_saturation(TF.adjust_contrast(TF.adjust_brightness(t, b), c), s).permute(1, 2, 0).numpy()
+    np.testing.assert_allclose(augment.adjust(jnp.asarray(rgb), b, c, s), ref, atol=1e-5)
+
+
+def test_random_shift_is_a_crop_of_the_edge_padded_frame():
+    img = np.random.default_rng(2).uniform(size=(8, 8, 3)).astype(np.float32)
+    padded = np.pad(img, ((4, 4), (4, 4), (0, 0)), mode="edge")
+    offsets = set()
+    for i in range(12):
+        out = np.asarray(augment.random_shift(jax.random.key(i), jnp.asarray(img), 4))
+        hits = [(dy, dx) for dy in range(9) for dx in range(9) if np.array_equal(out, padded[dy:dy + 8, dx:dx + 8])]
+        assert len(hits) == 1
+        offsets.add(hits[0])
+    assert len(offsets) > 6
+
+
+def test_augment_uses_one_key_per_frame():
+    frames = jax.random.uniform(jax.random.key(0), (2, 3, 8, 8, 3))
+    keys = jax.random.split(jax.random.key(1), (2, 3))
+    out = augment.augment(keys, frames)
+    assert out.shape == frames.shape and float(out.min()) >= 0.0 and float(out.max()) <= 1.0
+    single = augment.augment(keys[1, 2][None], frames[1, 2][None])[0]
+    np.testing.assert_allclose(out[1, 2], single, atol=1e-6)
+    np.testing.assert_array_equal(augment.augment(keys, frames, jitter=0.0, pad=0), frames)
