@@ -120,12 +120,12 @@ def test_forward_into_wall_is_blocked(step_in_room):
 def test_mjx_verdict_matches_reference(houses, world, slots):
     """Random positions over each house: MJX blocked <=> reference distance < r + CLEARANCE."""
     _, mjx_model = make_template(slots)
+    verdict = jax.jit(jax.vmap(lambda g, p: in_collision(mjx_model, g, p), in_axes=(None, 0)))
     rng = np.random.default_rng(1)
     for i, scene in enumerate(houses):
         x0, y0, x1, y1 = scene.bounds
         xy = rng.uniform([x0, y0], [x1, y1], (2048, 2)).astype(np.float32)
-        geoms = jax.tree.map(lambda x: jnp.asarray(x[i]), world)
-        blocked = np.asarray(jax.jit(jax.vmap(lambda p: in_collision(mjx_model, geoms, p)))(xy))
+        blocked = np.asarray(verdict(jax.tree.map(lambda x: x[i], world), xy))
         ref = clearance_reference(xy, scene) - (AGENT.radius + CLEARANCE)
         sure = np.abs(ref) > 1e-4
         np.testing.assert_array_equal(blocked[sure], ref[sure] < 0)
