@@ -1,0 +1,727 @@
+"""Episodes: per-house ImageNav goal pools sampled on device, and evaluation datasets on disk.
+
+Training (ImageNav). `goal_pool` picks spread-out goal points in a house (geodesic farthest-point
+sampling over well-clear cells of the house's main connected floor) and their distance fields;
+`build_episode_space` stacks S houses into an `EpisodeSpace` padded to common grid sizes, and
+`sample_imagenav_episode` draws (start, yaw, goal, geodesic) inside jit.
+
+Evaluation. `generate_dataset` writes habitat-style episodes for held-out houses (`python -m
+envs.episodes --task objectnav --split val ...`); `load_episodes` reads and validates them.
+Departures from habitat, kept everywhere:
+  * frame: our world is z-up, so positions are [x, y, z] with z the height above the floor (0 for
+    agent and viewpoint positions) and rotations are quaternions [x, y, z, w] about +z
+    (`yaw_quaternion`); habitat is y-up.
+  * scene_id is the house seed (int): `envs.scene.generate_house(scene_id)` rebuilds the house;
+    the CLI also writes `scenes/{seed}.json` beside the dataset.
+  * view_points are plain [x, y, 0] positions: free cells of the house's main floor component on a
+    `VIEWPOINT_SPACING` lattice whose centre is within `VIEWPOINT_RADIUS` (1 m) of the object's
+    footprint rectangle (distance from its edge, `geodesic.object_footprint` with all primitives),
+    from which the object is seen (`visible_fraction` > 0: a camera at the agent's camera height
+    aimed at the object shows at least one of its pixels; the renderer's ray caster decides
+    occlusion). A 0.1 m lattice keeps every
+    point of the region within 0.071 m of a viewpoint, inside the 0.1 m success radius.
+  * InstanceNav is one file for both goal kinds: every episode has the image-goal camera
+    (`goal_camera`: position, yaw, pitch, hfov_deg; rendered at eval time) and the text goal
+    (`attribute_data`); instances whose description fits another same-category instance of the
+    house are left out of the dataset.
+  * ObjectNav and InstanceNav store each goal list once, in a top-level `goals_by_category`
+    ("{seed}_{category}": every instance of the category) or `goals_by_instance`
+    ("{seed}_{object_id}"), as habitat's ObjectNav files do; `load_episodes` puts it back in each
+    episode's `goals`. goal_object_id is the object's index in `Scene.objects` (int).
+  * info.geodesic_distance is to the nearest viewpoint (ObjectNav, InstanceNav) or to the goal
+    position (ImageNav), on the occupancy grid (`envs.geodesic`), and is always finite.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import gzip
+import json
+import math
+import os
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.ndimage
+import scipy.sparse.csgraph
+
+from envs import geodesic
+from envs.config import GOAL_VIEW_HFOV_DEG, GRID_CELL, AgentConfig, TaskConfig
+from envs.geodesic import Grid
+from envs.scene import GOAL_CATEGORIES, Scene, SceneObject, stack_scenes
+
+TASKS = ("imagenav", "objectnav", "instancenav")
+DATASET_VERSION = 1
+VIEWPOINT_RADIUS = 1.0    # m from the object's footprint edge
+VIEWPOINT_SPACING = 0.1   # m between viewpoints (a multiple of the grid cell)
+NEIGHBOUR_RADIUS = 1.5    # m: objects this close count as "next to" an instance
+MIN_VALID_FRACTION = 0.2  # of (start, goal) pairs in range, per house, for device sampling
+VISIBILITY_VIEW = dict(height=24, width=24, hfov_deg=60.0)  # the camera that checks what a point sees
+MIN_GOAL_IMAGE_FRACTION = 0.02  # of VISIBILITY_VIEW pixels the goal object fills seen from a goal camera
+GOAL_CAMERA = dict(hfov_deg=(60.0, 100.0), height=(0.4, 1.6), distance=(1.0, 2.5))  # uniform ranges
+FRAME_NOTE = ("z-up world frame: positions [x, y, z] in metres, z above the floor; rotations are "
+              "quaternions [x, y, z, w] about +z; yaw from +x towards +y, pitch > 0 looks up")
+
+
+# ----------------------------------------------------------------------------------------------
+# Floors and goal pools (host).
+
+
+def main_component(grid: Grid, graph=None) -> np.ndarray:
+    """Free cells of the largest 8-connected floor component: (H, W) bool. Starts and goals are
+    drawn from it so every pair is reachable."""
+    graph = geodesic.grid_graph(np.asarray(grid.free), grid.cell) if graph is None else graph
+    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    labels = labels.reshape(grid.shape)
+    free = np.asarray(grid.free)
+    if not free.any():
+        raise ValueError("main_component: the grid has no free cell")
+    counts = np.bincount(labels[free])
+    return free & (labels == np.argmax(counts))
+
+
+@dataclasses.dataclass(frozen=True)
+class HouseGoals:
+    """ImageNav goal pool of one house (host arrays). nav_cells (N, 2) (iy, ix) of the main floor
+    component; goal_cells (G, 2); goal_xy (G, 2) m; fields (G, H, W) float32 m, inf unreachable."""
+
+    seed: int
+    grid: Grid
+    nav_cells: np.ndarray
+    goal_cells: np.ndarray
+    goal_xy: np.ndarray
+    fields: np.ndarray
+
+
+def goal_pool(scene: Scene, grid: Grid, num_goals: int, rng: np.random.Generator,
+              min_clearance: float = 0.3) -> HouseGoals:
+    """Pick `num_goals` goal points spread over the house and compute their distance fields.
+
+    Candidates: main-component cells with at least `min_clearance` m of free floor around them
+    (so goal views do not stare into a wall at point-blank range; all main-component cells when
+    fewer than num_goals qualify). Farthest-point sampling by geodesic distance: a random first
+    goal, then each next goal maximises its geodesic distance to the goals already chosen.
+    """
+    if num_goals < 1:
+        raise ValueError(f"goal_pool: num_goals = {num_goals} must be >= 1")
+    graph = geodesic.grid_graph(np.asarray(grid.free), grid.cell)
+    floor = main_component(grid, graph)
+    nav = np.argwhere(floor)
+    if len(nav) < num_goals:
+        raise ValueError(f"scene {scene.seed}: {len(nav)} navigable cells, fewer than num_goals={num_goals}")
+    clearance = scipy.ndimage.distance_transform_edt(floor) * grid.cell
+    cand = nav[clearance[floor] > min_clearance]
+    cand = cand if len(cand) >= num_goals else nav
+    chosen = [cand[rng.integers(len(cand))]]
+    fields = [geodesic.distance_field(grid, chosen[0], goals_are_cells=True, graph=graph)]
+    nearest = fields[0][cand[:, 0], cand[:, 1]]
+    for _ in range(num_goals - 1):
+        chosen.append(cand[np.argmax(nearest)])
+        fields.append(geodesic.distance_field(grid, chosen[-1], goals_are_cells=True, graph=graph))
+        nearest = np.minimum(nearest, fields[-1][cand[:, 0], cand[:, 1]])
+    goal_cells = np.array(chosen)
+    return HouseGoals(seed=scene.seed, grid=grid, nav_cells=nav, goal_cells=goal_cells,
+                      goal_xy=geodesic.cell_to_world(grid, goal_cells), fields=np.stack(fields))
+
+
+# ----------------------------------------------------------------------------------------------
+# Device episode space (ImageNav training).
+
+
+@flax.struct.dataclass
+class EpisodeSpace:
+    """S houses stacked for batched worlds, grids padded to (Hm, Wm) at the high-index end (the
+    origin, cell (0, 0)'s centre, is unchanged; padding is blocked and unreachable).
+
+    free (S, Hm, Wm) bool; origin (S, 2) float32; goal_xy (S, G, 2) float32 m;
+    goal_field (S, G, Hm, Wm) (float16 by default) m, UNREACHABLE where no path;
+    nav_cells (S, Nm, 2) int32 (iy, ix) of main-component cells, the first num_nav[s] valid;
+    num_nav (S,) int32; seed (S,) int32 house seeds; cell: grid cell (m, static).
+    """
+
+    free: Any
+    origin: Any
+    goal_xy: Any
+    goal_field: Any
+    nav_cells: Any
+    num_nav: Any
+    seed: Any
+    cell: float = flax.struct.field(pytree_node=False, default=GRID_CELL)
+
+    @property
+    def num_houses(self) -> int:
+        return self.free.shape[0]
+
+    @property
+    def num_goals(self) -> int:
+        return self.goal_xy.shape[1]
+
+
+def valid_fraction(pool: HouseGoals, min_geodesic: float, max_geodesic: float) -> float:
+    """Fraction of (navigable start cell, goal) pairs whose geodesic lies in [min, max]."""
+    d = pool.fields[:, pool.nav_cells[:, 0], pool.nav_cells[:, 1]]
+    return float(((d >= min_geodesic) & (d <= max_geodesic)).mean())
+
+
+def stack_pools(pools: list[HouseGoals], task: TaskConfig = TaskConfig(), field_dtype=jnp.float16) -> EpisodeSpace:
+    """Pad and stack per-house goal pools into an EpisodeSpace (device arrays).
+
+    Raises ValueError naming the house seed when its grids use another cell, its goal count
+    differs, or fewer than MIN_VALID_FRACTION of its (start, goal) pairs have a geodesic in
+    [task.min_geodesic, task.max_geodesic] (device sampling could then miss the range).
+    """
+    if not pools:
+        raise ValueError("stack_pools: no houses")
+    cell, g = pools[0].grid.cell, len(pools[0].goal_xy)
+    for p in pools:
+        if p.grid.cell != cell or len(p.goal_xy) != g:
+            raise ValueError(f"house {p.seed}: cell {p.grid.cell} / {len(p.goal_xy)} goals differ from "
+                             f"house {pools[0].seed}: cell {cell} / {g} goals")
+        frac = valid_fraction(p, task.min_geodesic, task.max_geodesic)
+        if frac < MIN_VALID_FRACTION:
+            raise ValueError(f"house {p.seed}: only {frac:.1%} of (start, goal) pairs have a geodesic in "
+                             f"[{task.min_geodesic}, {task.max_geodesic}] m (need {MIN_VALID_FRACTION:.0%})")
+    hm = max(p.grid.shape[0] for p in pools)
+    wm = max(p.grid.shape[1] for p in pools)
+    nm = max(len(p.nav_cells) for p in pools)
+
+    def pad(a, shape, value):
+        out = np.full(shape, value, a.dtype)
+        out[tuple(slice(0, n) for n in a.shape)] = a
+        return out
+
+    return EpisodeSpace(
+        free=jnp.asarray(np.stack([pad(np.asarray(p.grid.free), (hm, wm), False) for p in pools])),
+        origin=jnp.asarray(np.stack([p.grid.origin for p in pools]).astype(np.float32)),
+        goal_xy=jnp.asarray(np.stack([p.goal_xy for p in pools]).astype(np.float32)),
+        goal_field=jnp.asarray(np.stack([
+            pad(geodesic.device_field(p.fields, np.float32), (g, hm, wm), geodesic.UNREACHABLE)
+            for p in pools]).astype(field_dtype)),
+        nav_cells=jnp.asarray(np.stack([pad(p.nav_cells.astype(np.int32), (nm, 2), 0) for p in pools])),
+        num_nav=jnp.asarray(np.array([len(p.nav_cells) for p in pools], np.int32)),
+        seed=jnp.asarray(np.array([p.seed for p in pools], np.int32)),
+        cell=cell,
+    )
+
+
+def build_episode_space(scenes: list[Scene], num_goals: int, seed: int = 0, task: TaskConfig = TaskConfig(),
+                        agent: AgentConfig = AgentConfig(), cell: float = GRID_CELL,
+                        field_dtype=jnp.float16) -> EpisodeSpace:
+    """Occupancy grid + goal pool of every scene (rng seeded by (seed, house seed)), stacked."""
+    pools = []
+    for scene in scenes:
+        grid = geodesic.occupancy_grid(scene, cell=cell, inflate=agent.radius, agent_height=agent.height)
+        pools.append(goal_pool(scene, grid, num_goals, np.random.default_rng([seed, scene.seed])))
+    return stack_pools(pools, task, field_dtype)
+
+
+class ImageNavEpisode(NamedTuple):
+    """One sampled training episode: start_xy (2,) m, start_yaw () rad, goal_idx () int32 into
+    the house's goal pool, geodesic () m from start to goal."""
+
+    start_xy: jax.Array
+    start_yaw: jax.Array
+    goal_idx: jax.Array
+    geodesic: jax.Array
+
+
+def distance_to_goal(space: EpisodeSpace, house_idx, goal_idx, xy):
+    """Geodesic distance (m) from world points xy (..., 2) to pool goal `goal_idx` of house
+    `house_idx`: a nearest-cell gather (`geodesic.lookup`), UNREACHABLE off the floor."""
+    return geodesic.lookup(space.goal_field[house_idx, goal_idx], space.origin[house_idx], space.cell, xy)
+
+
+def sample_imagenav_episode(key, space: EpisodeSpace, house_idx, min_geodesic: float = TaskConfig.min_geodesic,
+                            max_geodesic: float = TaskConfig.max_geodesic, num_tries: int = 64) -> ImageNavEpisode:
+    """Draw an ImageNav episode in house `house_idx` (jittable, vmappable over key and house_idx).
+
+    `num_tries` candidate (start cell, goal) pairs are drawn uniformly at once: start among the
+    house's navigable cells, goal among its pool; the first whose geodesic lies in
+    [min_geodesic, max_geodesic] is kept. If none does (probability below
+    (1 - MIN_VALID_FRACTION) ** num_tries, ~6e-7 for 64 tries, as `stack_pools` checks), the
+    candidate nearest to the range is kept; it is still reachable. The start is a cell centre
+    (collision-free for the agent's disc); the yaw is uniform in [-pi, pi).
+    """
+    k_start, k_goal, k_yaw = jax.random.split(key, 3)
+    idx = jax.random.randint(k_start, (num_tries,), 0, space.num_nav[house_idx])
+    cells = space.nav_cells[house_idx, idx]
+    goals = jax.random.randint(k_goal, (num_tries,), 0, space.num_goals)
+    d = space.goal_field[house_idx, goals, cells[:, 0], cells[:, 1]].astype(jnp.float32)
+    miss = jnp.maximum(min_geodesic - d, 0.0) + jnp.maximum(d - max_geodesic, 0.0)
+    pick = jnp.argmin(miss)  # argmin returns the first of the zeros
+    start_xy = space.origin[house_idx] + cells[pick, ::-1].astype(jnp.float32) * space.cell
+    yaw = jax.random.uniform(k_yaw, (), jnp.float32, -jnp.pi, jnp.pi)
+    return ImageNavEpisode(start_xy, yaw, goals[pick].astype(jnp.int32), d[pick])
+
+
+# ----------------------------------------------------------------------------------------------
+# Geometry shared by the evaluation datasets.
+
+
+def yaw_quaternion(yaw: float) -> list[float]:
+    """Quaternion [x, y, z, w] of a rotation by `yaw` about +z."""
+    return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+
+
+def quaternion_yaw(q) -> float:
+    """Inverse of `yaw_quaternion` (ignores any tilt)."""
+    return 2.0 * math.atan2(q[2], q[3])
+
+
+def visible_fraction(scene: Scene, eyes: np.ndarray, obj: SceneObject, batch: int = 128) -> np.ndarray:
+    """How much of a view shows `obj`: (N,) fraction of pixels whose visible primitive is one of
+    obj's, for cameras at eyes (N, 3) aimed at the centre of obj's bbox, with VISIBILITY_VIEW
+    (renderer `envs.render.render_depth_batch`, so occlusion is the renderer's exact 3-D first
+    hit). Cameras are cast `batch` at a time (the last batch padded) and the scene is packed to
+    a multiple of 64 primitives, so houses share a few compiled programs."""
+    from envs import render
+
+    eyes = np.asarray(eyes, np.float32).reshape(-1, 3)
+    if len(eyes) == 0:
+        return np.zeros(0, np.float32)
+    centre = np.mean(np.array(obj.bbox, np.float64), axis=0)
+    delta = centre - eyes
+    yaw = np.arctan2(delta[:, 1], delta[:, 0]).astype(np.float32)
+    pitch = np.arctan2(delta[:, 2], np.linalg.norm(delta[:, :2], axis=-1)).astype(np.float32)
+    budget = 64 * int(np.ceil(len(scene.primitives) / 64))
+    packed = stack_scenes([scene], budget)
+    mine = np.flatnonzero(np.asarray(packed.object_id[0]) == obj.object_id)
+    n = len(eyes)
+    pad = (-n) % batch
+    eyes, yaw, pitch = (np.concatenate([a, np.repeat(a[:1], pad, 0)]) for a in (eyes, yaw, pitch))
+    out = []
+    for i in range(0, len(eyes), batch):
+        _, ids = render.render_depth_batch(packed, np.zeros(batch, np.int32), eyes[i:i + batch], yaw[i:i + batch],
+                                           pitch[i:i + batch], return_ids=True, **VISIBILITY_VIEW)
+        out.append(np.isin(np.asarray(ids), mine).mean(axis=(1, 2)))
+    return np.concatenate(out)[:n].astype(np.float32)
+
+
+def view_points(scene: Scene, grid: Grid, floor: np.ndarray, obj: SceneObject,
+                camera_height: float = AgentConfig.camera_height) -> np.ndarray:
+    """Viewpoints of an object (V, 2) world xy: see the module docstring."""
+    stride = max(1, int(round(VIEWPOINT_SPACING / grid.cell)))
+    lattice = np.zeros_like(floor)
+    lattice[::stride, ::stride] = True
+    cells = np.argwhere(floor & lattice)
+    xy = geodesic.cell_to_world(grid, cells).astype(np.float64)
+    near = geodesic.rect_distance(xy, geodesic.object_footprint(obj)[None])[:, 0] <= VIEWPOINT_RADIUS
+    xy = xy[near]
+    eyes = np.concatenate([xy, np.full((len(xy), 1), camera_height)], -1)
+    return xy[visible_fraction(scene, eyes, obj) > 0].astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Instance descriptions (InstanceNav text goal).
+
+
+def category_text(category: str) -> str:
+    return category.replace("_", " ")
+
+
+def neighbours(scene: Scene, obj: SceneObject, radius: float = NEIGHBOUR_RADIUS) -> list[SceneObject]:
+    """Other objects of obj's room within `radius` m of it, nearest first (what is across a wall
+    is not "next to" it). Distance between footprints = the smaller of corner-to-rectangle
+    distances either way (exact for disjoint rectangles)."""
+    me = geodesic.object_footprint(obj)
+    found = []
+    for other in scene.objects:
+        if other.object_id == obj.object_id or other.room_id != obj.room_id:
+            continue
+        them = geodesic.object_footprint(other)
+        d = min(geodesic.rect_distance(_rect_corners(them), me[None]).min(),
+                geodesic.rect_distance(_rect_corners(me), them[None]).min())
+        if d <= radius:
+            found.append((d, other.object_id, other))
+    return [o for _, _, o in sorted(found, key=lambda t: (t[0], t[1]))]
+
+
+def _rect_corners(box: np.ndarray) -> np.ndarray:
+    cx, cy, hx, hy, yaw = box
+    c, s = math.cos(yaw), math.sin(yaw)
+    uv = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy], [0.0, 0.0]])
+    return np.stack([cx + c * uv[:, 0] - s * uv[:, 1], cy + s * uv[:, 0] + c * uv[:, 1]], -1)
+
+
+def _room_type(scene: Scene, obj: SceneObject) -> str:
+    for room in scene.rooms:
+        if room.room_id == obj.room_id:
+            return room.room_type
+    raise ValueError(f"scene {scene.seed}: object {obj.object_id} has room_id {obj.room_id}, not a room of the scene")
+
+
+def _article(word: str) -> str:
+    return "an" if word[0] in "aeiou" else "a"
+
+
+def _plural(noun: str) -> str:
+    return noun + ("es" if noun.endswith(("s", "sh", "ch", "x")) else "s")
+
+
+def describe(scene: Scene, obj: SceneObject, max_neighbours: int = 2) -> dict:
+    """Text goal of an instance: intrinsic ("a large beige leather sofa") and extrinsic ("next to
+    a green plant and two white lamps in the living room") attributes, plus the facts they state.
+    The extrinsic part names obj's `max_neighbours` nearest neighbours (`neighbours`) and room."""
+    if not 0 <= max_neighbours <= 4:
+        raise ValueError(f"describe: max_neighbours = {max_neighbours} must be in [0, 4]")
+    near = neighbours(scene, obj)[:max_neighbours]
+    counts = collections.Counter((o.color, category_text(o.category)) for o in near)
+    named = [f"{_article(c)} {c} {n}" if k == 1 else f"{('two', 'three', 'four')[k - 2]} {c} {_plural(n)}"
+             for (c, n), k in counts.items()]
+    room = _room_type(scene, obj)
+    extrinsic = (f"next to {' and '.join(named)} in the {room}" if named else f"in the {room}")
+    return {
+        "intrinsic_attributes": f"{_article(obj.size)} {obj.size} {obj.color} {obj.material} {category_text(obj.category)}",
+        "extrinsic_attributes": extrinsic,
+        "facts": {"category": obj.category, "color": obj.color, "material": obj.material, "size": obj.size,
+                  "room": room, "neighbours": [[o.color, o.category] for o in near]},
+    }
+
+
+def fits(scene: Scene, facts: dict, obj: SceneObject) -> bool:
+    """True when everything a description states holds for `obj` (the neighbours it names are
+    among obj's neighbours within NEIGHBOUR_RADIUS, with multiplicity)."""
+    if (obj.category, obj.color, obj.material, obj.size, _room_type(scene, obj)) != (
+            facts["category"], facts["color"], facts["material"], facts["size"], facts["room"]):
+        return False
+    have = collections.Counter((o.color, o.category) for o in neighbours(scene, obj))
+    want = collections.Counter(tuple(n) for n in facts["neighbours"])
+    return all(have[k] >= v for k, v in want.items())
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation dataset generation.
+
+
+@dataclasses.dataclass
+class _House:
+    """What episode generation needs of one house."""
+
+    scene: Scene
+    grid: Grid
+    graph: Any
+    floor: np.ndarray    # main-component free cells (H, W)
+    cells: np.ndarray    # their (iy, ix), (N, 2)
+
+
+def _house(scene: Scene, agent: AgentConfig) -> _House:
+    grid = geodesic.occupancy_grid(scene, inflate=agent.radius, agent_height=agent.height)
+    graph = geodesic.grid_graph(np.asarray(grid.free), grid.cell)
+    floor = main_component(grid, graph)
+    return _House(scene, grid, graph, floor, np.argwhere(floor))
+
+
+def _start(house: _House, field: np.ndarray, rng: np.random.Generator, task: TaskConfig):
+    """A random main-floor start with a goal geodesic in [min, max]: (xy, yaw, geodesic) or None."""
+    d = field[house.cells[:, 0], house.cells[:, 1]]
+    ok = np.flatnonzero((d >= task.min_geodesic) & (d <= task.max_geodesic))
+    if len(ok) == 0:
+        return None
+    i = ok[rng.integers(len(ok))]
+    return geodesic.cell_to_world(house.grid, house.cells[i]), float(rng.uniform(-math.pi, math.pi)), float(d[i])
+
+
+def _xyz(xy, z: float = 0.0) -> list[float]:
+    return [round(float(xy[0]), 4), round(float(xy[1]), 4), round(float(z), 4)]
+
+
+def _episode(house: _House, start, **fields) -> dict:
+    xy, yaw, dist = start
+    return {"scene_id": house.scene.seed, "start_position": _xyz(xy), "start_rotation": yaw_quaternion(yaw),
+            **fields, "info": {"geodesic_distance": round(dist, 4)}}
+
+
+def _object_goal(obj: SceneObject, points: np.ndarray) -> dict:
+    return {"object_id": obj.object_id, "object_category": obj.category, "position": _xyz(obj.position[:2], obj.position[2]),
+            "bbox": [list(map(float, b)) for b in obj.bbox], "view_points": [_xyz(p) for p in points]}
+
+
+def _imagenav_house(house: _House, n: int, rng: np.random.Generator, task: TaskConfig, agent: AgentConfig):
+    clearance = scipy.ndimage.distance_transform_edt(house.floor) * house.grid.cell
+    goals = house.cells[clearance[house.floor] > 0.3]
+    goals = goals if len(goals) else house.cells
+    out = []
+    for _ in range(20 * n):
+        if len(out) == n:
+            break
+        g = goals[rng.integers(len(goals))]
+        field = geodesic.distance_field(house.grid, g, goals_are_cells=True, graph=house.graph)
+        start = _start(house, field, rng, task)
+        if start is None:
+            continue
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        xy = geodesic.cell_to_world(house.grid, g)
+        out.append(_episode(house, start, goals=[{
+            "position": _xyz(xy), "rotation": yaw_quaternion(yaw), "yaw": yaw, "pitch": 0.0,
+            "camera_height": agent.camera_height, "hfov_deg": GOAL_VIEW_HFOV_DEG}]))
+    return out, {}
+
+
+def _objectnav_house(house: _House, n: int, rng: np.random.Generator, task: TaskConfig, agent: AgentConfig):
+    scene = house.scene
+    by_cat, fields = {}, {}
+    for cat in GOAL_CATEGORIES:
+        goals = []
+        for obj in scene.objects:
+            if obj.category == cat:
+                pts = view_points(scene, house.grid, house.floor, obj)
+                if len(pts):
+                    goals.append((obj, pts))
+        if goals:
+            key = f"{scene.seed}_{cat}"
+            by_cat[key] = [_object_goal(o, p) for o, p in goals]
+            fields[cat] = geodesic.distance_field(house.grid, np.concatenate([p for _, p in goals]), graph=house.graph)
+    out = []
+    cats = sorted(fields)
+    for i in range(20 * n if cats else 0):
+        if len(out) == n:
+            break
+        cat = cats[i % len(cats)]
+        start = _start(house, fields[cat], rng, task)
+        if start is not None:
+            out.append(_episode(house, start, object_category=cat))
+    return out, by_cat
+
+
+def goal_camera(house: _House, obj: SceneObject, rng: np.random.Generator, tries: int = 32) -> dict | None:
+    """A goal-image camera unlike the agent's, framing `obj`: hfov, height and distance drawn
+    from GOAL_CAMERA, placed on a main-floor cell around the object, yaw and pitch aimed at the
+    centre of the object's bbox. Kept when the object fills at least MIN_GOAL_IMAGE_FRACTION of
+    the visibility view from there (that view is narrower than any goal camera's, same axis).
+    `tries` candidates are checked in one batch; the first that passes wins; None if none does."""
+    centre = np.mean(np.array(obj.bbox, np.float64), axis=0)
+    hfov = rng.uniform(*GOAL_CAMERA["hfov_deg"], tries)
+    height = rng.uniform(*GOAL_CAMERA["height"], tries)
+    dist = rng.uniform(*GOAL_CAMERA["distance"], tries)
+    ang = rng.uniform(-math.pi, math.pi, tries)
+    xy = centre[:2] + dist[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    ij = geodesic.world_to_cell_np(house.grid, xy)
+    h, w = house.grid.shape
+    ok = (ij[:, 0] >= 0) & (ij[:, 0] < h) & (ij[:, 1] >= 0) & (ij[:, 1] < w)
+    ok[ok] = house.floor[ij[ok, 0], ij[ok, 1]]
+    if not ok.any():
+        return None
+    eyes = np.concatenate([xy, height[:, None]], -1)[ok]
+    seen = visible_fraction(house.scene, eyes, obj) >= MIN_GOAL_IMAGE_FRACTION
+    if not seen.any():
+        return None
+    i = np.flatnonzero(ok)[np.argmax(seen)]
+    return {"position": _xyz(xy[i], height[i]), "yaw": math.atan2(centre[1] - xy[i, 1], centre[0] - xy[i, 0]),
+            "pitch": math.atan2(centre[2] - height[i], dist[i]), "hfov_deg": float(hfov[i])}
+
+
+def _instancenav_house(house: _House, n: int, rng: np.random.Generator, task: TaskConfig, agent: AgentConfig):
+    scene = house.scene
+    targets = []
+    for obj in scene.objects:
+        if obj.category not in GOAL_CATEGORIES:
+            continue
+        text = describe(scene, obj)
+        if sum(fits(scene, text["facts"], o) for o in scene.objects) != 1:
+            continue
+        pts = view_points(scene, house.grid, house.floor, obj)
+        camera = goal_camera(house, obj, rng) if len(pts) else None
+        if camera is not None:
+            field = geodesic.distance_field(house.grid, pts, graph=house.graph)
+            targets.append((obj, pts, camera, text, field))
+    out = []
+    for i in range(20 * n if targets else 0):
+        if len(out) == n:
+            break
+        obj, pts, camera, text, field = targets[i % len(targets)]
+        start = _start(house, field, rng, task)
+        if start is not None:
+            out.append(_episode(
+                house, start, goal_object_id=obj.object_id, object_category=obj.category, goal_camera=camera,
+                attribute_data={k: text[k] for k in ("intrinsic_attributes", "extrinsic_attributes")}))
+    return out, {f"{scene.seed}_{obj.object_id}": [_object_goal(obj, pts)] for obj, pts, *_ in targets}
+
+
+# Goals stored once per dataset, not per episode: task -> (top-level key, episode field naming the entry).
+SHARED_GOALS = {"objectnav": ("goals_by_category", "object_category"),
+                "instancenav": ("goals_by_instance", "goal_object_id")}
+_GENERATORS = {"imagenav": _imagenav_house, "objectnav": _objectnav_house, "instancenav": _instancenav_house}
+
+
+def generate_dataset(task_name: str, scenes: list[Scene], num_episodes: int, seed: int = 0,
+                     task: TaskConfig = TaskConfig(), agent: AgentConfig = AgentConfig(), progress: bool = False) -> dict:
+    """Episodes of `task_name` spread evenly over `scenes` (house h gets num_episodes // S, the
+    first num_episodes % S one more); starts have a geodesic in [task.min_geodesic,
+    task.max_geodesic] to the goal. Deterministic in (seed, house seeds). A house that cannot
+    supply its share (no reachable goal in range) gives fewer episodes; returns the dataset dict.
+    """
+    if task_name not in TASKS:
+        raise ValueError(f"task = {task_name!r}: expected one of {TASKS}")
+    if not scenes:
+        raise ValueError("generate_dataset: no scenes")
+    import tqdm
+
+    episodes, shared = [], {}
+    for h, scene in enumerate(tqdm.tqdm(scenes, desc=f"{task_name} houses", disable=not progress)):
+        share = num_episodes // len(scenes) + (h < num_episodes % len(scenes))
+        rng = np.random.default_rng([seed, scene.seed])
+        eps, goals = _GENERATORS[task_name](_house(scene, agent), share, rng, task, agent)
+        episodes += eps
+        shared.update(goals)
+    out = {"version": DATASET_VERSION, "task": task_name, "split": scenes[0].split, "frame": FRAME_NOTE,
+           "episodes": [{"episode_id": str(i), **ep} for i, ep in enumerate(episodes)]}
+    if task_name in SHARED_GOALS:
+        out[SHARED_GOALS[task_name][0]] = shared
+    return out
+
+
+def write_dataset(path: str, dataset: dict) -> None:
+    """Write a dataset dict as gzip-compressed JSON (creating parent folders)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with gzip.open(path, "wt", encoding="utf-8") as f:
+        json.dump(dataset, f, allow_nan=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading and validation.
+
+
+def _fail(path: str, ep_id, msg: str):
+    raise ValueError(f"{path}: episode {ep_id}: {msg}")
+
+
+def _vec(path, ep_id, name, v, n):
+    if not (isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
+        _fail(path, ep_id, f"'{name}' must be a list of {n} finite numbers, got {v!r}")
+
+
+def _check_view_goal(path, ep_id, goals, name):
+    if not isinstance(goals, list) or not goals:
+        _fail(path, ep_id, f"'{name}' must be a non-empty list of goals")
+    for j, g in enumerate(goals):
+        if not isinstance(g, dict):
+            _fail(path, ep_id, f"{name}[{j}] must be an object")
+        if "view_points" in g:
+            vps = g["view_points"]
+            if not isinstance(vps, list) or not vps:
+                _fail(path, ep_id, f"{name}[{j}] has no view_points (unreachable goal)")
+            for k, vp in enumerate(vps):
+                _vec(path, ep_id, f"{name}[{j}].view_points[{k}]", vp, 3)
+        _vec(path, ep_id, f"{name}[{j}].position", g.get("position"), 3)
+
+
+def _check_episode(path: str, task: str, ep: Any, shared: dict) -> dict:
+    if not isinstance(ep, dict):
+        _fail(path, "?", f"entry must be an object, got {type(ep).__name__}")
+    ep_id = ep.get("episode_id", "?")
+    required = ["episode_id", "scene_id", "start_position", "start_rotation", "info"]
+    required += {"imagenav": ["goals"], "objectnav": ["object_category"],
+                 "instancenav": ["goal_object_id", "object_category", "goal_camera", "attribute_data"]}[task]
+    for key in required:
+        if key not in ep:
+            _fail(path, ep_id, f"missing field '{key}'")
+    if not isinstance(ep["episode_id"], str):
+        _fail(path, ep_id, "'episode_id' must be a string")
+    if not isinstance(ep["scene_id"], int):
+        _fail(path, ep_id, f"'scene_id' must be the house seed (int), got {ep['scene_id']!r}")
+    _vec(path, ep_id, "start_position", ep["start_position"], 3)
+    _vec(path, ep_id, "start_rotation", ep["start_rotation"], 4)
+    if abs(np.linalg.norm(ep["start_rotation"]) - 1.0) > 1e-3:
+        _fail(path, ep_id, "'start_rotation' is not a unit quaternion")
+    dist = ep["info"].get("geodesic_distance") if isinstance(ep["info"], dict) else None
+    if not isinstance(dist, (int, float)) or not math.isfinite(dist) or dist < 0:
+        _fail(path, ep_id, f"info.geodesic_distance = {dist!r}: the goal is unreachable or the value is missing")
+    if task in ("objectnav", "instancenav") and ep["object_category"] not in GOAL_CATEGORIES:
+        _fail(path, ep_id, f"object_category {ep['object_category']!r} is not one of {GOAL_CATEGORIES}")
+    if task in SHARED_GOALS:
+        table, field = SHARED_GOALS[task]
+        key = f"{ep['scene_id']}_{ep[field]}"
+        if key not in shared:
+            _fail(path, ep_id, f"{table} has no entry '{key}'")
+        ep = {**ep, "goals": shared[key]}
+    _check_view_goal(path, ep_id, ep["goals"], "goals")
+    if task == "imagenav":
+        for j, g in enumerate(ep["goals"]):
+            for key in ("yaw", "pitch", "hfov_deg", "camera_height"):
+                if not isinstance(g.get(key), (int, float)) or not math.isfinite(g[key]):
+                    _fail(path, ep_id, f"goals[{j}].{key} must be a finite number")
+    if task == "instancenav":
+        cam = ep["goal_camera"]
+        if not isinstance(cam, dict):
+            _fail(path, ep_id, "'goal_camera' must be an object")
+        _vec(path, ep_id, "goal_camera.position", cam.get("position"), 3)
+        for key in ("yaw", "pitch", "hfov_deg"):
+            if not isinstance(cam.get(key), (int, float)) or not math.isfinite(cam[key]):
+                _fail(path, ep_id, f"goal_camera.{key} must be a finite number")
+        attrs = ep["attribute_data"]
+        for key in ("intrinsic_attributes", "extrinsic_attributes"):
+            if not isinstance(attrs, dict) or not isinstance(attrs.get(key), str) or not attrs[key]:
+                _fail(path, ep_id, f"attribute_data.{key} must be a non-empty string")
+        if len(ep["goals"]) != 1 or ep["goals"][0].get("object_id") != ep["goal_object_id"]:
+            _fail(path, ep_id, "goals must hold exactly the goal_object_id instance")
+    return ep
+
+
+def load_episodes(path: str) -> list[dict]:
+    """Read a dataset written by `write_dataset` and validate every episode.
+
+    Returns the episodes as dicts, each with its `goals` (ObjectNav and InstanceNav files store
+    them once, in goals_by_category / goals_by_instance, keyed "{scene_id}_{category or
+    object_id}"). Raises ValueError naming the file and episode id for a missing field, a
+    malformed entry, a duplicate id or an unreachable goal (no viewpoints, non-finite geodesic).
+    """
+    try:
+        with gzip.open(path, "rt", encoding="utf-8") as f:
+            data = json.load(f)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not a gzip-compressed JSON dataset: {e}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
+        raise ValueError(f"{path}: top level must be an object with an 'episodes' list")
+    task = data.get("task")
+    if task not in TASKS:
+        raise ValueError(f"{path}: 'task' = {task!r}, expected one of {TASKS}")
+    shared = data.get(SHARED_GOALS[task][0], {}) if task in SHARED_GOALS else {}
+    if not isinstance(shared, dict):
+        raise ValueError(f"{path}: '{SHARED_GOALS[task][0]}' must be an object")
+    episodes, seen = [], set()
+    for ep in data["episodes"]:
+        ep = _check_episode(path, task, ep, shared)
+        if ep["episode_id"] in seen:
+            _fail(path, ep["episode_id"], "duplicate episode_id")
+        seen.add(ep["episode_id"])
+        episodes.append(ep)
+    return episodes
+
+
+def main(argv=None) -> None:
+    from envs import scene as scene_lib
+
+    parser = argparse.ArgumentParser(description="Write an evaluation episode dataset (habitat-style json.gz).")
+    parser.add_argument("--task", choices=TASKS, required=True)
+    parser.add_argument("--split", choices=("val", "test"), default="val")
+    parser.add_argument("--num-episodes", type=int, default=1000)
+    parser.add_argument("--num-houses", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0, help="episode sampling seed")
+    parser.add_argument("--min-geodesic", type=float, default=TaskConfig.min_geodesic)
+    parser.add_argument("--max-geodesic", type=float, default=TaskConfig.max_geodesic)
+    parser.add_argument("--out", default=None, help="default: data/datasets/{task}/{split}/{split}.json.gz")
+    parser.add_argument("--no-scenes", action="store_true", help="do not write scenes/{seed}.json beside the dataset")
+    args = parser.parse_args(argv)
+    if args.num_episodes < 1 or args.num_houses < 1:
+        parser.error("--num-episodes and --num-houses must be >= 1")
+    task = TaskConfig(min_geodesic=args.min_geodesic, max_geodesic=args.max_geodesic)
+    out = args.out or os.path.join("data", "datasets", args.task, args.split, f"{args.split}.json.gz")
+    scenes = [scene_lib.generate_house(int(s)) for s in scene_lib.house_seeds(args.split, args.num_houses)]
+    dataset = generate_dataset(args.task, scenes, args.num_episodes, args.seed, task, progress=True)
+    write_dataset(out, dataset)
+    if not args.no_scenes:
+        folder = os.path.join(os.path.dirname(os.path.abspath(out)), "scenes")
+        os.makedirs(folder, exist_ok=True)
+        for s in scenes:
+            with open(os.path.join(folder, f"{s.seed}.json"), "w") as f:
+                f.write(s.to_json())
+    load_episodes(out)
+    print(f"wrote {len(dataset['episodes'])} {args.task} episodes from {len(scenes)} houses to {out}")
+
+
+if __name__ == "__main__":
+    main()
