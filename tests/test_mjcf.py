@@ -8,12 +8,7 @@ import pytest
 
 from envs.config import AgentConfig
 from envs.mjcf import GROUP_AGENT, GROUP_PROXY, collision_proxies, scene_to_mjcf
-from envs.scene import Primitive, Room, Scene, SceneObject
-
-try:  # the house generator lands separately; until then only the hand-built scene is tested
-    from envs.scene import generate_house
-except ImportError:
-    generate_house = None
+from envs.scene import Primitive, Room, Scene, SceneObject, generate_house
 
 GRAY = (0.5, 0.5, 0.5)
 MJ_TYPE = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -39,7 +34,7 @@ def hand_built_scene() -> Scene:
 
 
 def scenes():
-    return [hand_built_scene()] + ([generate_house(seed) for seed in (0, 1, 2)] if generate_house else [])
+    return [hand_built_scene()] + [generate_house(seed) for seed in (0, 1, 2)]
 
 
 def _geom(m, name):

@@ -10,15 +10,11 @@ import pytest
 
 from envs.config import AgentConfig
 from envs.mjcf import collision_proxies, scene_to_mjcf
+from envs.scene import generate_house
 from envs.physics import (CLEARANCE, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, AgentPose,
                           build_world_geoms, free_start_poses, in_collision, make_rollout, make_template,
                           move_agent)
 from test_mjcf import hand_built_scene
-
-try:  # the house generator lands separately; until then the hand-built scene stands in
-    from envs.scene import generate_house
-except ImportError:
-    generate_house = None
 
 AGENT = AgentConfig()
 SLOTS = 8
@@ -42,7 +38,7 @@ def clearance_reference(xy: np.ndarray, scene) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def houses():
-    return [generate_house(0), generate_house(1)] if generate_house else [hand_built_scene()]
+    return [generate_house(0), generate_house(1)]
 
 
 @pytest.fixture(scope="module")
