@@ -167,7 +167,7 @@ def plant(rng, s, rgb, mat) -> Design:
         _cylinder(0.0, 0.0, pot, pot + 0.01, r - 0.015, SOIL, "stone"),
         _capsule(0.0, 0.0, pot, stem_top, 0.025, STEM, "wood"),
     ]
-    n = int(rng.integers(2, 5))
+    n = int(rng.integers(2, 4))
     reach = r
     top = stem_top
     for k in range(n):
@@ -254,8 +254,7 @@ def wardrobe(rng, s, rgb, mat) -> Design:
     parts = [_box(0.0, 0.0, 0.0, h, d, w, rgb, mat)]
     for sy in (-1, 1):
         parts.append(_box(d / 2 + 0.005, sy * w / 4, 0.05, h - 0.05, 0.01, w / 2 - 0.03, door, mat))
-        parts.append(_box(d / 2 + 0.02, sy * 0.06, 0.9, 1.3, 0.02, 0.02, STEEL, "metal"))
-    return Design(tuple(parts), d / 2 + 0.03, w / 2, h)
+    return Design(tuple(parts), d / 2 + 0.01, w / 2, h)
 
 
 def lamp(rng, s, rgb, mat) -> Design:

@@ -142,50 +142,113 @@ class Scene:
         return _scene_from_dict(d)
 
 
-def _tuple(x: Any) -> Any:
-    return tuple(_tuple(v) for v in x) if isinstance(x, (list, tuple)) else x
+# What from_json accepts per field: "int", "num", "str", "list", n (n numbers) or (2, 3) (a 2x3 matrix).
+_FIELD_KINDS: dict[type, dict[str, Any]] = {
+    Primitive: {"kind": "str", "pos": 3, "yaw": "num", "size": 3, "color": 3, "material": "str", "object_id": "int"},
+    Room: {"room_id": "int", "room_type": "str", "rect": 4, "floor_color": 3, "floor_material": "str",
+           "wall_color": 3, "wall_material": "str"},
+    SceneObject: {"object_id": "int", "category": "str", "color": "str", "material": "str", "size": "str",
+                  "position": 3, "yaw": "num", "bbox": (2, 3), "room_id": "int", "primitives": "list"},
+    Scene: {"seed": "int", "split": "str", "rooms": "list", "structure": "list", "objects": "list",
+            "ceiling_height": "num"},
+}
 
 
-def _build(klass, d: dict, where: str, **override):
+def _choices(klass: type, name: str) -> tuple | None:
+    """The names a string field may take (None: any)."""
+    if name in ("material", "floor_material", "wall_material"):
+        return MATERIALS
+    return {(Primitive, "kind"): PRIMITIVE_KINDS, (Room, "room_type"): ROOM_TYPES,
+            (SceneObject, "category"): OBJECT_CATEGORIES, (SceneObject, "color"): COLOR_NAMES,
+            (SceneObject, "size"): SIZES, (Scene, "split"): tuple(SPLIT_SEEDS)}.get((klass, name))
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _field(klass: type, name: str, v: Any, where: str) -> Any:
+    """Check one JSON value against _FIELD_KINDS and return it with lists made tuples."""
+    kind = _FIELD_KINDS[klass][name]
+    bad = f"scene JSON: {where}.{name} = {v!r}"
+    if kind == "int":
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise ValueError(f"{bad} must be an integer")
+    elif kind == "num":
+        if not _is_num(v):
+            raise ValueError(f"{bad} must be a number")
+    elif kind == "str":
+        if not isinstance(v, str):
+            raise ValueError(f"{bad} must be a string")
+        allowed = _choices(klass, name)
+        if allowed is not None and v not in allowed:
+            raise ValueError(f"{bad} is not one of {allowed}")
+    elif kind == "list":
+        if not isinstance(v, list):
+            raise ValueError(f"{bad} must be a list")
+        return v
+    else:
+        rows, cols = (1, kind) if isinstance(kind, int) else kind
+        m = [v] if rows == 1 else v
+        if (not isinstance(m, list) or len(m) != rows
+                or not all(isinstance(r, list) and len(r) == cols and all(map(_is_num, r)) for r in m)):
+            want = f"{cols} numbers" if rows == 1 else f"{rows} lists of {cols} numbers"
+            raise ValueError(f"{bad} must be {want}")
+        return tuple(tuple(r) for r in v) if rows > 1 else tuple(v)
+    return v
+
+
+def _build(klass, d: Any, where: str, **override):
     if not isinstance(d, dict):
         raise ValueError(f"scene JSON: {where} must be an object, got {type(d).__name__}")
+    names = {f.name for f in dataclasses.fields(klass)}
+    extra = sorted(set(d) - names)
+    if extra:
+        raise ValueError(f"scene JSON: {where} has unknown field(s) {extra}")
     kwargs = {}
     for f in dataclasses.fields(klass):
-        if f.name in override:
-            kwargs[f.name] = override[f.name]
-        elif f.name in d:
-            kwargs[f.name] = _tuple(d[f.name])
-        elif f.default is dataclasses.MISSING:
-            raise ValueError(f"scene JSON: {where} is missing field '{f.name}'")
+        if f.name not in d:
+            if f.default is dataclasses.MISSING:
+                raise ValueError(f"scene JSON: {where} is missing field '{f.name}'")
+            continue
+        value = _field(klass, f.name, d[f.name], where)
+        kwargs[f.name] = override.get(f.name, value)
     return klass(**kwargs)
 
 
-def _primitive_from_dict(d: dict, where: str) -> Primitive:
-    p = _build(Primitive, d, where)
-    if p.kind not in PRIMITIVE_KINDS:
-        raise ValueError(f"scene JSON: {where}.kind = {p.kind!r}, expected one of {PRIMITIVE_KINDS}")
-    if p.material not in MATERIALS:
-        raise ValueError(f"scene JSON: {where}.material = {p.material!r}, expected one of {MATERIALS}")
-    if len(p.pos) != 3 or len(p.size) != 3 or len(p.color) != 3:
-        raise ValueError(f"scene JSON: {where} pos, size and color must have 3 entries")
-    return p
+def _primitives(items: list, owner: int, where: str) -> tuple[Primitive, ...]:
+    prims = tuple(_build(Primitive, p, f"{where}[{i}]") for i, p in enumerate(items))
+    for i, p in enumerate(prims):
+        if p.object_id != owner:
+            raise ValueError(f"scene JSON: {where}[{i}].object_id = {p.object_id}, expected {owner}")
+    return prims
 
 
-def _scene_from_dict(d: dict) -> Scene:
+def _scene_from_dict(d: Any) -> Scene:
     if not isinstance(d, dict):
         raise ValueError("scene JSON: top level must be an object")
     for key in ("rooms", "structure", "objects"):
         if key not in d:
-            raise ValueError(f"scene JSON is missing field '{key}'")
+            raise ValueError(f"scene JSON: scene is missing field '{key}'")
+        _field(Scene, key, d[key], "scene")
     rooms = tuple(_build(Room, r, f"rooms[{i}]") for i, r in enumerate(d["rooms"]))
-    structure = tuple(_primitive_from_dict(p, f"structure[{i}]") for i, p in enumerate(d["structure"]))
+    for i, r in enumerate(rooms):
+        if r.room_id != i:
+            raise ValueError(f"scene JSON: rooms[{i}].room_id = {r.room_id}, expected {i}")
+        if not (r.rect[0] < r.rect[2] and r.rect[1] < r.rect[3]):
+            raise ValueError(f"scene JSON: rooms[{i}].rect = {r.rect} must have x0 < x1 and y0 < y1")
+    structure = _primitives(d["structure"], STRUCTURE, "structure")
     objects = []
     for i, o in enumerate(d["objects"]):
-        prims = tuple(
-            _primitive_from_dict(p, f"objects[{i}].primitives[{j}]")
-            for j, p in enumerate(o.get("primitives", []) if isinstance(o, dict) else [])
-        )
-        objects.append(_build(SceneObject, o, f"objects[{i}]", primitives=prims))
+        where = f"objects[{i}]"
+        items = o.get("primitives", []) if isinstance(o, dict) else []
+        obj = _build(SceneObject, o, where, primitives=_primitives(
+            _field(SceneObject, "primitives", items, where), i, f"{where}.primitives"))
+        if obj.object_id != i:
+            raise ValueError(f"scene JSON: {where}.object_id = {obj.object_id}, expected {i}")
+        if not 0 <= obj.room_id < len(rooms):
+            raise ValueError(f"scene JSON: {where}.room_id = {obj.room_id} names no room")
+        objects.append(obj)
     return _build(Scene, d, "scene", rooms=rooms, structure=structure, objects=tuple(objects))
 
 
@@ -537,7 +600,7 @@ def _windows(rng, rects, types, edges) -> list[tuple[int, int, float, float, flo
         spans = [(k, s, e) for k in range(4) for s, e in _exterior_spans(rects, edges, r, k) if e - s >= 1.8]
         rng.shuffle(spans)
         for n, (k, s, e) in enumerate(spans[:2]):
-            if rng.random() > (0.85 if n == 0 else 0.35):
+            if rng.random() > (0.85 if n == 0 else 0.3):
                 continue
             w = round(np.floor(rng.uniform(0.8, min(1.6, e - s - 1.0)) / _SNAP + 1e-9) * _SNAP, 4)
             c = _snap(rng.uniform(s + 0.5 + w / 2, e - 0.5 - w / 2))
@@ -552,8 +615,10 @@ def _wall_box(k: int, line: float, a: float, b: float, z0: float, z1: float, ext
               room: Room) -> Primitive:
     """The box of room side k between a and b (along the line) and heights z0..z1."""
     nx, ny = _INWARD[k]
-    half_t = WALL_T / 2 if exterior else WALL_T / 4
-    off = 0.0 if exterior else WALL_T / 4
+    # An interior half wall reaches 1 mm past the shared line so that its neighbour's half overlaps
+    # it: no crack between the two halves for a ray or a raster to slip through.
+    half_t = WALL_T / 2 if exterior else WALL_T / 4 + 0.0005
+    off = 0.0 if exterior else WALL_T / 4 - 0.0005
     mid, half = (a + b) / 2, (b - a) / 2
     if k in (0, 2):
         pos, size = (mid, line + ny * off, (z0 + z1) / 2), (half, half_t, (z1 - z0) / 2)
