@@ -59,8 +59,9 @@ DATASET_VERSION = 1
 VIEWPOINT_RADIUS = 1.0    # m from the object's footprint edge
 VIEWPOINT_SPACING = 0.1   # m between viewpoints (a multiple of the grid cell)
 NEIGHBOUR_RADIUS = 1.5    # m: objects this close count as "next to" an instance
+UNCOLOURED = ("window",)  # categories a description names without their colour
 MIN_VALID_FRACTION = 0.2  # of (start, goal) pairs in range, per house, for device sampling
-VISIBILITY_VIEW = dict(height=24, width=24, hfov_deg=60.0)  # the camera that checks what a point sees
+VISIBILITY_VIEW = dict(height=16, width=16, hfov_deg=60.0)  # the camera that checks what a point sees
 MIN_GOAL_IMAGE_FRACTION = 0.02  # of VISIBILITY_VIEW pixels the goal object fills seen from a goal camera
 GOAL_CAMERA = dict(hfov_deg=(60.0, 100.0), height=(0.4, 1.6), distance=(1.0, 2.5))  # uniform ranges
 FRAME_NOTE = ("z-up world frame: positions [x, y, z] in metres, z above the floor; rotations are "
@@ -362,6 +363,11 @@ def _plural(noun: str) -> str:
     return noun + ("es" if noun.endswith(("s", "sh", "ch", "x")) else "s")
 
 
+def _neighbour_key(obj: SceneObject) -> tuple[str | None, str]:
+    """(colour, category) a description names a neighbour by; windows go without a colour."""
+    return (None if obj.category in UNCOLOURED else obj.color), obj.category
+
+
 def describe(scene: Scene, obj: SceneObject, max_neighbours: int = 2) -> dict:
     """Text goal of an instance: intrinsic ("a large beige leather sofa") and extrinsic ("next to
     a green plant and two white lamps in the living room") attributes, plus the facts they state.
@@ -369,16 +375,19 @@ def describe(scene: Scene, obj: SceneObject, max_neighbours: int = 2) -> dict:
     if not 0 <= max_neighbours <= 4:
         raise ValueError(f"describe: max_neighbours = {max_neighbours} must be in [0, 4]")
     near = neighbours(scene, obj)[:max_neighbours]
-    counts = collections.Counter((o.color, category_text(o.category)) for o in near)
-    named = [f"{_article(c)} {c} {n}" if k == 1 else f"{('two', 'three', 'four')[k - 2]} {c} {_plural(n)}"
-             for (c, n), k in counts.items()]
+    counts = collections.Counter(_neighbour_key(o) for o in near)
+    named = []
+    for (color, category), k in counts.items():
+        words = ([color] if color else []) + [category_text(category)]
+        phrase = " ".join(words[:-1] + [words[-1] if k == 1 else _plural(words[-1])])
+        named.append(f"{_article(phrase)} {phrase}" if k == 1 else f"{('two', 'three', 'four')[k - 2]} {phrase}")
     room = _room_type(scene, obj)
     extrinsic = (f"next to {' and '.join(named)} in the {room}" if named else f"in the {room}")
     return {
         "intrinsic_attributes": f"{_article(obj.size)} {obj.size} {obj.color} {obj.material} {category_text(obj.category)}",
         "extrinsic_attributes": extrinsic,
         "facts": {"category": obj.category, "color": obj.color, "material": obj.material, "size": obj.size,
-                  "room": room, "neighbours": [[o.color, o.category] for o in near]},
+                  "room": room, "neighbours": [list(_neighbour_key(o)) for o in near]},
     }
 
 
@@ -388,7 +397,7 @@ def fits(scene: Scene, facts: dict, obj: SceneObject) -> bool:
     if (obj.category, obj.color, obj.material, obj.size, _room_type(scene, obj)) != (
             facts["category"], facts["color"], facts["material"], facts["size"], facts["room"]):
         return False
-    have = collections.Counter((o.color, o.category) for o in neighbours(scene, obj))
+    have = collections.Counter(_neighbour_key(o) for o in neighbours(scene, obj))
     want = collections.Counter(tuple(n) for n in facts["neighbours"])
     return all(have[k] >= v for k, v in want.items())
 

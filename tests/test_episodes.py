@@ -332,3 +332,16 @@ def test_bad_files_name_the_episode(datasets, tmp_path):
     (tmp_path / "plain.json.gz").write_text("{}")
     with pytest.raises(ValueError, match="plain.json.gz: not a gzip"):
         episodes.load_episodes(str(tmp_path / "plain.json.gz"))
+
+
+def test_cli_writes_dataset_and_scenes(tmp_path, capsys):
+    from envs.scene import generate_house, house_seeds
+
+    out = tmp_path / "imagenav" / "val" / "val.json.gz"
+    episodes.main(["--task", "imagenav", "--split", "val", "--num-episodes", "5", "--num-houses", "1",
+                   "--out", str(out)])
+    eps = episodes.load_episodes(str(out))
+    seed = house_seeds("val", 1)[0]
+    assert len(eps) == 5 and {ep["scene_id"] for ep in eps} == {seed}
+    assert Scene.from_json((out.parent / "scenes" / f"{seed}.json").read_text()) == generate_house(seed)
+    assert "wrote 5 imagenav episodes from 1 houses" in capsys.readouterr().out
