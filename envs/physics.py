@@ -129,13 +129,14 @@ def contact_distance(mjx_model: mjx.Model, geoms: WorldGeoms, xy: jax.Array) -> 
     g = geoms.pos.shape[0]
     if g < k:
         raise ValueError(f"WorldGeoms has {g} proxies per house, fewer than the template's {k} slots")
+    pos, quat, size = geoms.pos, geoms.quat, geoms.size
     if g > k:
         _, idx = jax.lax.top_k(-proxy_distance(geoms, xy), k)
-        geoms = jax.tree.map(lambda x: x[idx], geoms.replace(num=None))
+        pos, quat, size = pos[idx], quat[idx], size[idx]
     model = mjx_model.tree_replace({
-        "geom_pos": mjx_model.geom_pos.at[:k].set(geoms.pos),
-        "geom_quat": mjx_model.geom_quat.at[:k].set(geoms.quat),
-        "geom_size": mjx_model.geom_size.at[:k].set(geoms.size),
+        "geom_pos": mjx_model.geom_pos.at[:k].set(pos),
+        "geom_quat": mjx_model.geom_quat.at[:k].set(quat),
+        "geom_size": mjx_model.geom_size.at[:k].set(size),
     })
     data = mjx.make_data(model)
     data = data.replace(qpos=jnp.concatenate([xy, jnp.zeros((1,), xy.dtype)]))
@@ -157,9 +158,13 @@ def move_agent(mjx_model: mjx.Model, geoms: WorldGeoms, pose: AgentPose, action:
     """Apply one discrete action (STOP .. LOOK_DOWN) to one agent: (new pose, collided).
 
     MOVE_FORWARD: xy += forward_step * (cos yaw, sin yaw) unless MJX finds contact there, then the
-    pose is unchanged and collided is True. TURN_LEFT/RIGHT: yaw +-= turn (wrapped to [-pi, pi)).
+    pose is unchanged and collided is True. Only the end position is checked, which cannot skip
+    an obstacle while forward_step < 2 * radius (checked). TURN_LEFT/RIGHT: yaw +-= turn (wrapped to [-pi, pi)).
     LOOK_UP/DOWN: pitch +-= tilt, clipped to +-pitch_limit. STOP: nothing.
     """
+    if agent.forward_step >= 2 * agent.radius:
+        raise ValueError(f"agent.forward_step = {agent.forward_step} >= 2 * agent.radius: a step could jump over a "
+                         f"thin wall (only the end position is checked)")
     forward = action == MOVE_FORWARD
     heading = jnp.stack([jnp.cos(pose.yaw), jnp.sin(pose.yaw)])
     proposed = pose.xy + agent.forward_step * heading
@@ -250,3 +255,15 @@ def physics_bench(num_envs: int = 256, num_steps: int = 100, seeds: Sequence[int
     print(f"physics [{jax.devices()[0].platform}] envs={num_envs} steps={num_steps} proxies<={max_geoms} "
           f"slots={slots}: compile {compile_s:.1f} s, {figures['world_steps_per_s']:,.0f} world-steps/s")
     return figures
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Figure (a): MJX motion and collision alone.")
+    parser.add_argument("--num-envs", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--slots", type=int, nargs="+", default=[DEFAULT_SLOTS, 0], help="0: no culling")
+    args = parser.parse_args()
+    for k in args.slots:
+        physics_bench(args.num_envs, args.steps, num_slots=k or None)

@@ -153,7 +153,7 @@ def test_random_rollouts_never_penetrate(houses, rollout):
     for s, scene in enumerate(houses):
         env = index == s
         # every visited pose keeps the clearance (independent NumPy reference)
-        xy = traj.xy[:, env].reshape(-1, 2)
+        xy = np.concatenate([np.asarray(start.xy)[env], traj.xy[:, env].reshape(-1, 2)])
         assert clearance_reference(xy, scene).min() >= AGENT.radius + CLEARANCE - 1e-4
         # every collided flag is what the reference says about the proposed position
         heading = np.stack([np.cos(prev_yaw), np.sin(prev_yaw)], -1)
@@ -176,6 +176,8 @@ def test_bad_input_is_named(houses, template):
         build_world_geoms(houses, 2)
     with pytest.raises(ValueError, match="num_slots"):
         make_template(0)
+    with pytest.raises(ValueError, match="forward_step"):
+        move_agent(template[1], None, None, MOVE_FORWARD, AgentConfig(forward_step=0.4))
     geoms = jax.tree.map(lambda x: jnp.asarray(x[0]), build_world_geoms([hand_built_scene()], SLOTS - 2))
     with pytest.raises(ValueError, match=f"fewer than the template's {SLOTS} slots"):
         in_collision(template[1], geoms, jnp.zeros(2))
