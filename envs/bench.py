@@ -1,0 +1,142 @@
+"""Environment throughput: `python -m envs.bench --num-envs N --size 64 128 --house-primitives 150`.
+
+Prints env-steps/s for (a) motion and collision alone (MJX, random actions), (b) rendering alone
+(RGB-D at random poses), (c) the full `NavEnv.step_batch` with rendering and automatic resets, for
+each image size, plus the device, the houses' primitive and proxy counts and compile times.
+Every figure is the best of `--repeats` runs of a jitted `lax.scan` over `--steps` steps (so the
+host is out of the loop). `--out file.json` also writes the figures. Runs unchanged on GPU.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import physics, render
+from envs.config import CameraConfig, TaskConfig
+from envs.nav_env import NavEnv, build_houses, random_goal_views
+from envs.scene import generate_house, house_seeds
+
+
+def pick_houses(num_houses: int, target_primitives: int, tolerance: float = 0.25, max_tries: int = 200):
+    """The first `num_houses` training houses whose primitive count is within `tolerance` of the
+    target (the closest ones if too few qualify within `max_tries` seeds)."""
+    scored = []
+    for seed in house_seeds("train", max_tries):
+        scene = generate_house(seed)
+        scored.append((abs(len(scene.primitives) - target_primitives), scene))
+        if sum(err <= tolerance * target_primitives for err, _ in scored) >= num_houses:
+            break
+    scored.sort(key=lambda e: e[0])
+    return [scene for _, scene in scored[:num_houses]]
+
+
+def _timed(fn, args, repeats: int) -> tuple[float, float]:
+    """(compile + first run seconds, best run seconds) of a jitted fn."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    first = time.perf_counter() - t0
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def bench_physics(env: NavEnv, states, steps: int, repeats: int) -> dict:
+    """(a) MJX motion and collision alone, random actions from the envs' start poses."""
+    rollout = physics.make_rollout(env.mjx_model, steps, env.agent)
+    pose = physics.AgentPose(xy=states.agent_xy, yaw=states.agent_yaw, pitch=states.camera_pitch)
+    compile_s, run_s = _timed(rollout, (env.houses.geoms, states.episode.house, pose, jax.random.key(1)), repeats)
+    return {"compile_s": compile_s, "steps_per_s": states.agent_yaw.shape[0] * steps / run_s}
+
+
+def bench_render(env: NavEnv, states, steps: int, repeats: int, size: int) -> dict:
+    """(b) RGB-D rendering alone at size x size, the cameras turning 30 deg per step."""
+    house = states.episode.house
+    position = jnp.concatenate([states.agent_xy, jnp.full_like(states.agent_xy[:, :1], env.agent.camera_height)], -1)
+
+    def run(yaw0, pitch):
+        def body(yaw, _):
+            rgb, depth = render.render_batch(env.houses.packed, house, position, yaw, pitch, height=size, width=size,
+                                             hfov_deg=env.camera.hfov_deg, max_depth=env.camera.max_depth,
+                                             **env.render_options)
+            return yaw + math.radians(30.0), rgb[:, 0, 0, 0] + depth[:, 0, 0]
+        return jax.lax.scan(body, yaw0, None, length=steps)[1]
+
+    compile_s, run_s = _timed(run, (states.agent_yaw, states.camera_pitch), repeats)
+    return {"compile_s": compile_s, "steps_per_s": house.shape[0] * steps / run_s}
+
+
+def bench_step(env: NavEnv, states, steps: int, repeats: int) -> dict:
+    """(c) the full batched step (motion, collision, reward, metrics, auto-reset, rendering)."""
+    def run(states, key):
+        def body(s, k):
+            actions = jax.random.randint(k, s.reward.shape, 0, env.action_size)
+            s = env.step_batch(s, actions)
+            return s, s.reward
+        return jax.lax.scan(body, states, jax.random.split(key, steps))
+
+    compile_s, run_s = _timed(run, (states, jax.random.key(2)), repeats)
+    return {"compile_s": compile_s, "steps_per_s": states.reward.shape[0] * steps / run_s}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num-envs", type=int, default=64)
+    parser.add_argument("--size", type=int, nargs="+", default=[64, 128], help="square image sizes")
+    parser.add_argument("--house-primitives", type=int, default=150, help="target primitives per house")
+    parser.add_argument("--num-houses", type=int, default=2)
+    parser.add_argument("--num-goals", type=int, default=8, help="goal pool per house")
+    parser.add_argument("--steps", type=int, default=20, help="steps per timed scan")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--reward-type", default="psl")
+    parser.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = parser.parse_args(argv)
+    for name in ("num_envs", "num_houses", "num_goals", "steps", "repeats", "house_primitives"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+
+    device = jax.devices()[0]
+    t0 = time.perf_counter()
+    scenes = pick_houses(args.num_houses, args.house_primitives)
+    houses = build_houses(scenes, args.num_goals)
+    build_s = time.perf_counter() - t0
+    figures = {
+        "device": f"{device.platform}:{device.device_kind}", "num_envs": args.num_envs, "steps": args.steps,
+        "house_seeds": [s.seed for s in scenes], "house_primitives": [len(s.primitives) for s in scenes],
+        "house_proxies": [int(n) for n in np.asarray(houses.geoms.num)], "build_houses_s": build_s, "rows": [],
+    }
+    print(f"device {figures['device']}; {args.num_envs} envs; houses {figures['house_seeds']} with "
+          f"{figures['house_primitives']} primitives, {figures['house_proxies']} collision proxies "
+          f"(built in {build_s:.1f} s)")
+    print(f"{'what':<28}{'size':>6}{'compile s':>11}{'env-steps/s':>14}")
+
+    def row(what, size, result):
+        figures["rows"].append({"what": what, "size": size, **result})
+        print(f"{what:<28}{size or '-':>6}{result['compile_s']:>11.1f}{result['steps_per_s']:>14,.0f}", flush=True)
+
+    goal_views = random_goal_views(houses, num_views=4, dim=64, seed=0)
+    for i, size in enumerate(args.size):
+        camera = CameraConfig(height=size, width=size)
+        env = NavEnv(houses, goal_views, reward_type=args.reward_type, task=TaskConfig(), camera=camera)
+        states = jax.jit(env.reset_batch)(jax.random.split(jax.random.key(0), args.num_envs))
+        if i == 0:
+            row("(a) motion + collision", None, bench_physics(env, states, args.steps, args.repeats))
+        row("(b) render rgb-d", size, bench_render(env, states, args.steps, args.repeats, size))
+        row("(c) full step", size, bench_step(env, states, args.steps, args.repeats))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(figures, f, indent=1)
+    return figures
+
+
+if __name__ == "__main__":
+    main()

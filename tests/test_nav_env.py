@@ -1,0 +1,209 @@
+"""NavEnv on two small generated houses, 8 environments, 32x32 renders, a 10-step time limit.
+
+Compiled once per module: reset_batch, step_batch and jax.vmap(reset); every test reuses them.
+References are independent of the env: host geodesic fields (envs.geodesic), the goal-view table,
+the action semantics (0.25 m forward, 30 deg turns).
+"""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import geodesic
+from envs.config import CameraConfig, TaskConfig
+from envs.nav_env import (LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, GoalViews, NavEnv, build_houses,
+                          random_goal_views)
+from envs.scene import generate_house, house_seeds
+
+N, SIZE, MAX_STEPS, GOALS, VIEWS, DIM = 8, 32, 10, 4, 3, 16
+TASK = TaskConfig(max_steps=MAX_STEPS)
+
+
+@pytest.fixture(scope="module")
+def world():
+    scenes = [generate_house(s, num_rooms=2) for s in house_seeds("train", 2)]
+    houses = build_houses(scenes, GOALS)
+    gv = random_goal_views(houses, VIEWS, DIM, seed=1)
+    # Views at three pitches; the last view of house 1's goals is padding (never sampled).
+    pitch = np.broadcast_to(np.radians([0.0, 30.0, -30.0]).astype(np.float32), gv.pitch.shape).copy()
+    valid = np.ones(gv.valid.shape, bool)
+    valid[1, :, -1] = False
+    gv = gv.replace(pitch=pitch, valid=valid)
+    env = NavEnv(houses, gv, reward_type="psl", task=TASK, camera=CameraConfig(height=SIZE, width=SIZE),
+                 render_options=dict(method="brute"))
+    grids = [geodesic.occupancy_grid(s) for s in scenes]
+    return dict(env=env, scenes=scenes, grids=grids, gv=gv, reset=jax.jit(env.reset_batch),
+                step=jax.jit(env.step_batch), vreset=jax.jit(jax.vmap(env.reset)))
+
+
+@pytest.fixture(scope="module")
+def start(world):
+    return world["reset"](jax.random.split(jax.random.key(0), N))
+
+
+def _host_distance(world, state):
+    """Geodesic distance (m) of each env's agent to its goal from a host field (independent path)."""
+    out = []
+    for i in range(N):
+        h, g = int(state.episode.house[i]), int(state.episode.goal[i])
+        grid = world["grids"][h]
+        field = geodesic.distance_field(grid, np.asarray(world["env"].houses.space.goal_xy[h, g]))
+        iy, ix = geodesic.world_to_cell_np(grid, np.asarray(state.agent_xy[i]))
+        out.append(field[iy, ix])
+    return np.array(out)
+
+
+def _actions(a):
+    return jnp.full((N,), a, jnp.int32)
+
+
+def test_reset_observations_and_episode(world, start):
+    s = start
+    assert s.obs["rgb"].shape == (N, SIZE, SIZE, 3) and s.obs["rgb"].dtype == jnp.uint8
+    assert s.obs["depth"].shape == (N, SIZE, SIZE, 1) and s.obs["depth"].dtype == jnp.float32
+    depth = np.asarray(s.obs["depth"])
+    assert np.all(np.isfinite(depth)) and depth.min() > 0 and depth.max() <= CameraConfig.max_depth
+    assert s.obs["goal"].shape == (N, DIM) and s.obs["goal"].dtype == jnp.float32
+    assert s.agent_xy.shape == (N, 2) and s.agent_yaw.shape == (N,) and s.camera_pitch.shape == (N,)
+    assert np.all(np.asarray(s.done) == 0) and np.all(np.asarray(s.info["steps"]) == 0)
+    np.testing.assert_array_equal(s.camera_pitch, 0.0)
+    # The goal is the sampled view of the table; padding views are never drawn.
+    gv, ep = world["gv"], s.episode
+    h, g, v = (np.asarray(x) for x in (ep.house, ep.goal, ep.view))
+    assert np.all(gv.valid[h, g, v])
+    np.testing.assert_array_equal(s.obs["goal"], np.asarray(gv.embedding, np.float32)[h, g, v])
+    np.testing.assert_array_equal(ep.goal_yaw, gv.yaw[h, g, v])
+    np.testing.assert_array_equal(ep.goal_pitch, gv.pitch[h, g, v])
+    # The start distance is the host geodesic, in the task's range; the start cell is free.
+    d = _host_distance(world, s)
+    np.testing.assert_allclose(s.metrics["distance_to_goal"], d, atol=0.01)
+    assert np.all((d >= TASK.min_geodesic - 0.01) & (d <= TASK.max_geodesic + 0.01))
+    expected = {"success", "spl", "soft_spl", "distance_to_goal", "num_steps", "collisions",
+                "reward/success", "reward/angle_success", "reward/distance", "reward/angle", "reward/slack"}
+    assert expected <= set(s.metrics)
+    assert {"truncation", "collided", "steps"} <= set(s.info)
+
+
+def test_vmapped_reset_equals_batched_reset(world, start):
+    single = world["vreset"](jax.random.split(jax.random.key(0), N))
+    for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(start)):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32), atol=1e-6)
+
+
+def test_deterministic(world, start):
+    again = world["reset"](jax.random.split(jax.random.key(0), N))
+    np.testing.assert_array_equal(again.obs["rgb"], start.obs["rgb"])
+    a, b = world["step"](start, _actions(MOVE_FORWARD)), world["step"](again, _actions(MOVE_FORWARD))
+    np.testing.assert_array_equal(a.agent_xy, b.agent_xy)
+    np.testing.assert_array_equal(a.obs["depth"], b.obs["depth"])
+    other = world["reset"](jax.random.split(jax.random.key(1), N))
+    assert not np.array_equal(other.agent_xy, start.agent_xy)
+
+
+def test_forward_motion_reward_and_path_length(world, start):
+    s0 = start
+    s1 = world["step"](s0, _actions(MOVE_FORWARD))
+    collided = np.asarray(s1.info["collided"]) > 0
+    heading = np.stack([np.cos(s0.agent_yaw), np.sin(s0.agent_yaw)], -1)
+    want = np.where(collided[:, None], s0.agent_xy, np.asarray(s0.agent_xy) + 0.25 * heading)
+    np.testing.assert_allclose(s1.agent_xy, want, atol=1e-5)
+    np.testing.assert_allclose(s1.metrics["collisions"], collided.astype(np.float32))
+    np.testing.assert_allclose(s1.metrics["reward/distance"],
+                               np.asarray(s0.metrics["distance_to_goal"]) - _host_distance(world, s1), atol=0.01)
+    np.testing.assert_allclose(s1.metrics["reward/slack"], TASK.slack_reward)
+    total = sum(np.asarray(s1.metrics[f"reward/{t}"]) for t in
+                ("success", "angle_success", "distance", "angle", "slack"))
+    np.testing.assert_allclose(s1.reward, total, atol=1e-6)
+    # A moved agent stays on free floor.
+    for i in np.flatnonzero(~collided):
+        grid = world["grids"][int(s1.episode.house[i])]
+        iy, ix = geodesic.world_to_cell_np(grid, np.asarray(s1.agent_xy[i]))
+        assert grid.free[iy, ix]
+    # Path length counts real displacements only: 0.25 m per unblocked step.
+    s2 = world["step"](s1, _actions(MOVE_FORWARD))
+    moved = (~collided).astype(np.float32) + (1 - np.asarray(s2.info["collided"]))
+    np.testing.assert_allclose(s2.metrics["num_steps"], 2.0)
+    np.testing.assert_allclose(s2.episode.stats.path_length, 0.25 * moved, atol=1e-5)
+    np.testing.assert_allclose(s2.metrics["collisions"], 2.0 - moved)
+
+
+def test_look_up_changes_pitch_not_position(world, start):
+    s = world["step"](start, _actions(LOOK_UP))
+    np.testing.assert_allclose(s.camera_pitch, math.radians(30.0), atol=1e-6)
+    np.testing.assert_array_equal(s.agent_xy, start.agent_xy)
+
+
+def test_time_limit_truncates_and_resets(world, start):
+    s = start
+    for t in range(1, MAX_STEPS + 1):
+        prev = s
+        s = world["step"](s, _actions(TURN_LEFT))
+        if t < MAX_STEPS:
+            assert np.all(np.asarray(s.done) == 0) and np.all(np.asarray(s.info["steps"]) == t)
+            np.testing.assert_array_equal(s.agent_xy, start.agent_xy)
+    np.testing.assert_array_equal(s.done, 1.0)
+    np.testing.assert_array_equal(s.info["truncation"], 1.0)
+    np.testing.assert_array_equal(s.metrics["num_steps"], float(MAX_STEPS))
+    np.testing.assert_array_equal(s.metrics["success"], 0.0)
+    np.testing.assert_array_equal(s.metrics["reward/distance"], 0.0)
+    # The finished episode turned 10 x 30 deg in place; the returned pose is a new episode's.
+    np.testing.assert_allclose(s.metrics["distance_to_goal"], prev.metrics["distance_to_goal"])
+    np.testing.assert_array_equal(s.info["steps"], 0)
+    assert not np.allclose(s.agent_xy, start.agent_xy)
+    np.testing.assert_array_equal(s.camera_pitch, 0.0)
+    np.testing.assert_allclose(s.episode.distance, _host_distance(world, s), atol=0.01)
+    # And it runs on: the next step is step 1 of the new episode.
+    s = world["step"](s, _actions(TURN_LEFT))
+    np.testing.assert_array_equal(s.info["steps"], 1)
+    np.testing.assert_array_equal(s.done, 0.0)
+
+
+def test_stop_terminates_and_scores_success(world, start):
+    # Envs 0-3 teleported onto their goal (0, 1 facing the goal yaw, 2, 3 turned 90 deg away); 4-7 stay.
+    ep = start.episode
+    near = np.arange(N) < 4
+    xy = np.where(near[:, None], ep.goal_xy, start.agent_xy)
+    yaw = np.where(near, np.asarray(ep.goal_yaw) + np.where(np.arange(N) < 2, 0.0, math.pi / 2), start.agent_yaw)
+    s = start.replace(agent_xy=jnp.asarray(xy, jnp.float32), agent_yaw=jnp.asarray(yaw, jnp.float32))
+    d = _host_distance(world, s)
+    out = world["step"](s, _actions(STOP))
+    np.testing.assert_array_equal(out.done, 1.0)
+    np.testing.assert_array_equal(out.info["truncation"], 0.0)
+    success = (d < TASK.success_distance).astype(np.float32)
+    np.testing.assert_array_equal(success[:4], 1.0)
+    np.testing.assert_array_equal(out.metrics["success"], success)
+    np.testing.assert_allclose(out.metrics["reward/success"], 5.0 * success)
+    np.testing.assert_allclose(out.metrics["reward/angle_success"], 5.0 * success * (np.arange(N) < 2))
+    # No path walked: spl = success; soft spl from the start distance d_0 kept in the episode.
+    np.testing.assert_allclose(out.metrics["spl"], success)
+    d0 = np.asarray(start.metrics["distance_to_goal"])
+    np.testing.assert_allclose(out.metrics["soft_spl"], np.maximum(0, 1 - d / d0), atol=0.01)
+    np.testing.assert_array_equal(out.info["steps"], 0)
+
+
+def test_reward_type_reaches_the_angle(world, start):
+    env = world["env"]
+    zson = NavEnv(env.houses, world["gv"], reward_type="zson", task=TASK, camera=env.camera)
+    ep = jax.tree.map(lambda x: x[0], start.episode).replace(goal_yaw=0.4, goal_pitch=math.radians(-30.0))
+    assert float(env._angle(0.4, 0.0, ep)) == pytest.approx(0.0, abs=1e-6)
+    assert float(zson._angle(0.4, 0.0, ep)) == pytest.approx(math.radians(30.0), abs=1e-5)
+
+
+def test_bad_inputs_name_the_field(world):
+    env = world["env"]
+    gv = world["gv"]
+    with pytest.raises(ValueError, match="reward_type"):
+        NavEnv(env.houses, gv, reward_type="exact")
+    with pytest.raises(ValueError, match="goal_views.embedding"):
+        NavEnv(env.houses, gv.replace(embedding=gv.embedding[:, :2]))
+    with pytest.raises(ValueError, match="goal_views.pitch"):
+        NavEnv(env.houses, gv.replace(pitch=gv.pitch[..., :1]))
+    valid = np.array(gv.valid)
+    valid[1, 2] = False
+    with pytest.raises(ValueError, match="house 1 goal 2"):
+        NavEnv(env.houses, gv.replace(valid=valid))
+    assert isinstance(gv, GoalViews)
