@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from envs.config import AgentConfig
-from envs.mjcf import GROUP_AGENT, GROUP_PROXY, collision_proxies, scene_to_mjcf
+from envs.mjcf import GROUP_AGENT, GROUP_PROXY, collision_proxies, load_mjcf, scene_to_mjcf
 from envs.scene import Primitive, Room, Scene, SceneObject, generate_house
 
 GRAY = (0.5, 0.5, 0.5)
@@ -124,3 +124,8 @@ def test_bad_primitive_names_scene_and_index():
     nan = dataclasses.replace(scene.structure[0], pos=(float("nan"), 0.0, 1.0))
     with pytest.raises(ValueError, match=r"scene 7: primitive 0 .*non-finite"):
         scene_to_mjcf(dataclasses.replace(scene, structure=(nan,) + scene.structure[1:]))
+
+
+def test_load_failure_names_the_scene():
+    with pytest.raises(ValueError, match="scene 3: MJCF failed to load"):
+        load_mjcf('<mujoco><worldbody><geom type="box" size="1"/></worldbody></mujoco>', "scene 3")
