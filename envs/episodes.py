@@ -63,7 +63,9 @@ UNCOLOURED = ("window",)  # categories a description names without their colour
 MIN_VALID_FRACTION = 0.2  # of (start, goal) pairs in range, per house, for device sampling
 VISIBILITY_VIEW = dict(height=16, width=16, hfov_deg=60.0)  # the camera that checks what a point sees
 MIN_GOAL_IMAGE_FRACTION = 0.02  # of VISIBILITY_VIEW pixels the goal object fills seen from a goal camera
-GOAL_CAMERA = dict(hfov_deg=(60.0, 100.0), height=(0.4, 1.6), distance=(1.0, 2.5))  # uniform ranges
+# InstanceNav goal cameras: height and distance (m) uniform in these ranges; hfov (deg) one of
+# these values (the renderer compiles once per hfov, so a few values keep eval cheap).
+GOAL_CAMERA = dict(hfov_deg=(60.0, 70.0, 80.0, 90.0, 100.0), height=(0.4, 1.6), distance=(1.0, 2.5))
 FRAME_NOTE = ("z-up world frame: positions [x, y, z] in metres, z above the floor; rotations are "
               "quaternions [x, y, z, w] about +z; yaw from +x towards +y, pitch > 0 looks up")
 
@@ -498,12 +500,12 @@ def _objectnav_house(house: _House, n: int, rng: np.random.Generator, task: Task
 
 def goal_camera(house: _House, obj: SceneObject, rng: np.random.Generator, tries: int = 32) -> dict | None:
     """A goal-image camera unlike the agent's, framing `obj`: hfov, height and distance drawn
-    from GOAL_CAMERA, placed on a main-floor cell around the object, yaw and pitch aimed at the
+    from GOAL_CAMERA (independently of each other), placed on a main-floor cell around the object, yaw and pitch aimed at the
     centre of the object's bbox. Kept when the object fills at least MIN_GOAL_IMAGE_FRACTION of
     the visibility view from there (that view is narrower than any goal camera's, same axis).
     `tries` candidates are checked in one batch; the first that passes wins; None if none does."""
     centre = np.mean(np.array(obj.bbox, np.float64), axis=0)
-    hfov = rng.uniform(*GOAL_CAMERA["hfov_deg"], tries)
+    hfov = rng.choice(GOAL_CAMERA["hfov_deg"], tries)
     height = rng.uniform(*GOAL_CAMERA["height"], tries)
     dist = rng.uniform(*GOAL_CAMERA["distance"], tries)
     ang = rng.uniform(-math.pi, math.pi, tries)
@@ -699,6 +701,118 @@ def load_episodes(path: str) -> list[dict]:
         seen.add(ep["episode_id"])
         episodes.append(ep)
     return episodes
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation episodes on device.
+
+
+@flax.struct.dataclass
+class EvalEpisodes:
+    """E loaded episodes over S houses, as device arrays for a jitted evaluation.
+
+    house (E,) int32 index into the scenes they were built with; start_xy (E, 2) m; start_yaw (E,)
+    rad; geodesic (E,) m (the dataset's info.geodesic_distance); field_idx (E,) int32 into
+    goal_field (F, Hm, Wm) (float16; m to the nearest goal point, UNREACHABLE where no path; one
+    field per distinct goal set: ObjectNav episodes of one house and category share one);
+    origin (S, 2) float32 grid origins; goal_xy (E, 2) goal position (ImageNav) or object
+    position (others); goal camera of the goal image (ImageNav: the goal view at camera height,
+    InstanceNav: `goal_camera`, ObjectNav: zeros): camera_position (E, 3), camera_yaw,
+    camera_pitch, camera_hfov_deg (E,). cell: grid cell (m, static).
+    """
+
+    house: Any
+    start_xy: Any
+    start_yaw: Any
+    geodesic: Any
+    field_idx: Any
+    goal_field: Any
+    origin: Any
+    goal_xy: Any
+    camera_position: Any
+    camera_yaw: Any
+    camera_pitch: Any
+    camera_hfov_deg: Any
+    cell: float = flax.struct.field(pytree_node=False, default=GRID_CELL)
+
+
+def goal_points(ep: dict) -> np.ndarray:
+    """Goal points (K, 2) of a loaded episode: every viewpoint of every goal, else goal positions."""
+    return np.array([p[:2] for g in ep["goals"] for p in g.get("view_points", [g["position"]])], np.float64)
+
+
+def _goal_camera(ep: dict) -> tuple[list[float], float, float, float]:
+    if "goal_camera" in ep:
+        c = ep["goal_camera"]
+        return c["position"], c["yaw"], c["pitch"], c["hfov_deg"]
+    g = ep["goals"][0]
+    if "yaw" in g:
+        return [*g["position"][:2], g["camera_height"]], g["yaw"], g["pitch"], g["hfov_deg"]
+    return [0.0, 0.0, 0.0], 0.0, 0.0, 0.0
+
+
+def build_eval_episodes(eps: list[dict], scenes: list[Scene], agent: AgentConfig = AgentConfig(),
+                        cell: float = GRID_CELL, tolerance: float = 0.1, field_dtype=jnp.float16) -> EvalEpisodes:
+    """Device arrays for loaded episodes (`load_episodes`) in `scenes` (looked up by seed).
+
+    Rebuilds each house's occupancy grid and each goal set's distance field, and checks that the
+    start's geodesic matches the dataset's info.geodesic_distance within `tolerance` m: a
+    mismatch (a house generated differently from the one the dataset was made in, or another
+    agent) raises ValueError naming the episode, as does a missing scene.
+    """
+    by_seed = {s.seed: i for i, s in enumerate(scenes)}
+    if len(by_seed) != len(scenes):
+        raise ValueError(f"build_eval_episodes: scene seeds {[s.seed for s in scenes]} repeat")
+    grids, graphs, fields, field_of = [], [], [], {}
+    for s in scenes:
+        grids.append(geodesic.occupancy_grid(s, cell=cell, inflate=agent.radius, agent_height=agent.height))
+        graphs.append(geodesic.grid_graph(np.asarray(grids[-1].free), cell))
+    rows = []
+    for ep in eps:
+        if ep["scene_id"] not in by_seed:
+            raise ValueError(f"episode {ep['episode_id']}: scene {ep['scene_id']} is not among the scenes given")
+        h = by_seed[ep["scene_id"]]
+        pts = goal_points(ep)
+        key = (h, pts.round(4).tobytes())
+        if key not in field_of:
+            try:
+                field = geodesic.distance_field(grids[h], pts, graph=graphs[h])
+            except ValueError as e:
+                raise ValueError(f"episode {ep['episode_id']}: {e}") from None
+            field_of[key] = len(fields)
+            fields.append(geodesic.device_field(field, np.float32))
+        f = field_of[key]
+        start = np.array(ep["start_position"][:2])
+        iy, ix = geodesic.world_to_cell_np(grids[h], start)
+        inside = 0 <= iy < grids[h].shape[0] and 0 <= ix < grids[h].shape[1]
+        d = float(fields[f][iy, ix]) if inside else geodesic.UNREACHABLE
+        if abs(d - ep["info"]["geodesic_distance"]) > tolerance:
+            raise ValueError(f"episode {ep['episode_id']}: geodesic from the start is {d:.3f} m in scene "
+                             f"{ep['scene_id']}, the dataset says {ep['info']['geodesic_distance']:.3f} m")
+        obj_xy = ep["goals"][0]["position"][:2]
+        rows.append((h, start, quaternion_yaw(ep["start_rotation"]), ep["info"]["geodesic_distance"], f, obj_xy,
+                     *_goal_camera(ep)))
+    if not rows:
+        raise ValueError("build_eval_episodes: no episodes")
+    hm = max(g.shape[0] for g in grids)
+    wm = max(g.shape[1] for g in grids)
+    padded = np.full((len(fields), hm, wm), geodesic.UNREACHABLE, np.float32)
+    for i, f in enumerate(fields):
+        padded[i, :f.shape[0], :f.shape[1]] = f
+    col = list(zip(*rows))
+    f32 = lambda x: jnp.asarray(np.array(x, np.float32))  # noqa: E731
+    return EvalEpisodes(
+        house=jnp.asarray(np.array(col[0], np.int32)), start_xy=f32(col[1]), start_yaw=f32(col[2]),
+        geodesic=f32(col[3]), field_idx=jnp.asarray(np.array(col[4], np.int32)),
+        goal_field=jnp.asarray(padded.astype(field_dtype)),
+        origin=f32([g.origin for g in grids]), goal_xy=f32(col[5]), camera_position=f32(col[6]),
+        camera_yaw=f32(col[7]), camera_pitch=f32(col[8]), camera_hfov_deg=f32(col[9]), cell=cell)
+
+
+def eval_distance(ev: EvalEpisodes, episode_idx, xy):
+    """Geodesic distance (m) from world points xy (..., 2) to episode `episode_idx`'s nearest goal
+    point (habitat's distance_to_goal; success = STOP with it <= the success distance)."""
+    return geodesic.lookup(ev.goal_field[ev.field_idx[episode_idx]], ev.origin[ev.house[episode_idx]], ev.cell, xy)
 
 
 def main(argv=None) -> None:

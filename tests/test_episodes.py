@@ -279,8 +279,7 @@ def test_instancenav_describes_only_distinguishable_instances(furnished, dataset
         attrs = ep["attribute_data"]
         assert attrs["intrinsic_attributes"] == f"a {obj.size} {obj.color} {obj.material} {obj.category}"
         cam = ep["goal_camera"]
-        lo, hi = episodes.GOAL_CAMERA["hfov_deg"]
-        assert lo <= cam["hfov_deg"] <= hi and 0.4 <= cam["position"][2] <= 1.6
+        assert cam["hfov_deg"] in (60, 70, 80, 90, 100) and 0.4 <= cam["position"][2] <= 1.6
         centre = np.mean(np.array(obj.bbox), axis=0)
         d = centre - np.array(cam["position"])
         assert 1.0 - 1e-3 <= math.hypot(d[0], d[1]) <= 2.5 + 1e-3
@@ -345,3 +344,33 @@ def test_cli_writes_dataset_and_scenes(tmp_path, capsys):
     assert len(eps) == 5 and {ep["scene_id"] for ep in eps} == {seed}
     assert Scene.from_json((out.parent / "scenes" / f"{seed}.json").read_text()) == generate_house(seed)
     assert "wrote 5 imagenav episodes from 1 houses" in capsys.readouterr().out
+
+
+def test_eval_episodes_gather_distances_on_device(furnished, datasets):
+    for task, (_, path) in datasets.items():
+        eps = episodes.load_episodes(path)
+        ev = episodes.build_eval_episodes(eps, [one_room_scene(), furnished])
+        assert np.asarray(ev.house).tolist() == [1] * len(eps)
+        fn = jax.jit(jax.vmap(episodes.eval_distance, (None, 0, 0)))
+        idx = jnp.arange(len(eps))
+        at_start = np.asarray(fn(ev, idx, ev.start_xy))
+        np.testing.assert_allclose(at_start, [ep["info"]["geodesic_distance"] for ep in eps], atol=5e-3)
+        first_goal = jnp.asarray(np.array([episodes.goal_points(ep)[0] for ep in eps], np.float32))
+        assert (np.asarray(fn(ev, idx, first_goal)) == 0).all()
+        yaw = [episodes.quaternion_yaw(ep["start_rotation"]) for ep in eps]
+        np.testing.assert_allclose(np.asarray(ev.start_yaw), yaw, atol=1e-6)
+        if task == "objectnav":  # one field per category of the house
+            assert ev.goal_field.shape[0] == len({ep["object_category"] for ep in eps})
+        if task == "instancenav":
+            np.testing.assert_allclose(np.asarray(ev.camera_hfov_deg), [ep["goal_camera"]["hfov_deg"] for ep in eps])
+
+
+def test_eval_episodes_reject_mismatched_houses(furnished, datasets):
+    eps = episodes.load_episodes(datasets["objectnav"][1])
+    with pytest.raises(ValueError, match="episode 0: scene 7 is not among"):
+        episodes.build_eval_episodes(eps, [one_room_scene()])
+    with pytest.raises(ValueError, match="repeat"):
+        episodes.build_eval_episodes(eps, [furnished, two_room_scene()])
+    eps[2] = {**eps[2], "info": {"geodesic_distance": eps[2]["info"]["geodesic_distance"] + 1.0}}
+    with pytest.raises(ValueError, match="episode 2: geodesic from the start"):
+        episodes.build_eval_episodes(eps, [furnished])
