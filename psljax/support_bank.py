@@ -19,20 +19,18 @@ from __future__ import annotations
 
 import argparse
 import functools
-import hashlib
-import os
 import time
-import zipfile
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from psljax.goal_store import load_checked_npz, save_checked_npz
+
 PAPER_THRESHOLD = 0.8        # lambda of Sec. 4.4
 DEFAULT_CAPACITY = 100_000   # about the 0.1M vectors the paper ends with (best in its Fig. VI)
 SUPPORT_BANK_FILE = "support_bank.npz"  # saved beside a checkpoint under this name
-_FORMAT_VERSION = 1
 
 
 @flax.struct.dataclass
@@ -242,22 +240,10 @@ def retrieve_goal(bank: SupportBank, query, temperature: float, *, nearest: bool
 # Files.
 
 
-def _digest(members: np.ndarray, threshold: float, clip_id: str, capacity: int) -> str:
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(members).tobytes())
-    h.update(f"{members.dtype.str}|{members.shape}|{threshold!r}|{clip_id}|{capacity}".encode())
-    return h.hexdigest()
-
-
 def save_support_bank(bank: SupportBank, path: str) -> None:
-    """Write the members, lambda, CLIP id, capacity and a SHA-256 to `path` (.npz), atomically."""
-    members = bank.members
-    thr, cap = float(bank.threshold), bank.capacity
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, members=members, threshold=np.float64(thr), clip_id=np.str_(bank.clip_id),
-             capacity=np.int64(cap), version=np.int64(_FORMAT_VERSION),
-             sha256=np.str_(_digest(members, thr, bank.clip_id, cap)))
-    os.replace(tmp, path)
+    """Write the members, lambda, CLIP id and capacity to `path` (.npz) with a SHA-256, atomically."""
+    save_checked_npz(path, {"members": bank.members},
+                     {"threshold": float(bank.threshold), "clip_id": bank.clip_id, "capacity": bank.capacity})
 
 
 def load_support_bank(path: str, clip_id: str | None = None) -> SupportBank:
@@ -266,20 +252,8 @@ def load_support_bank(path: str, clip_id: str | None = None) -> SupportBank:
     Raises ValueError naming the file when it is missing, truncated, corrupt (checksum), from
     another format version, or made with a CLIP model other than `clip_id` (when given).
     """
-    if not os.path.exists(path):
-        raise ValueError(f"support bank file {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in ("members", "threshold", "clip_id", "capacity", "version", "sha256")}
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as e:
-        raise ValueError(f"support bank file {path} is unreadable or incomplete: {e}") from None
-    if int(data["version"]) != _FORMAT_VERSION:
-        raise ValueError(f"support bank file {path} has format version {int(data['version'])}, "
-                         f"expected {_FORMAT_VERSION}")
-    members, thr = data["members"], float(data["threshold"])
-    file_clip, cap = str(data["clip_id"]), int(data["capacity"])
-    if _digest(members, thr, file_clip, cap) != str(data["sha256"]):
-        raise ValueError(f"support bank file {path} is corrupt: its SHA-256 does not match its contents")
+    arrays, meta = load_checked_npz(path, ("members",), "support bank")
+    members, cap, file_clip = arrays["members"], int(meta["capacity"]), str(meta["clip_id"])
     if clip_id is not None and clip_id != file_clip:
         raise ValueError(f"support bank file {path} was made with CLIP model {file_clip!r}, "
                          f"but {clip_id!r} is in use")
@@ -290,7 +264,7 @@ def load_support_bank(path: str, clip_id: str | None = None) -> SupportBank:
     emb = np.zeros((cap, members.shape[1]), members.dtype)
     emb[:n] = members
     return SupportBank(embeddings=jnp.asarray(emb), mask=jnp.asarray(np.arange(cap) < n),
-                       count=jnp.int32(n), threshold=thr, clip_id=file_clip)
+                       count=jnp.int32(n), threshold=float(meta["threshold"]), clip_id=file_clip)
 
 
 # ----------------------------------------------------------------------------------------------

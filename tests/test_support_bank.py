@@ -158,3 +158,34 @@ def test_file_round_trip_and_checks(tmp_path):
 def test_benchmark_runs_small():
     rows = sb.benchmark(num_bank=500, dim=16, batch_sizes=(3,), chunk_size=128, repeats=1)
     assert rows[0]["batch"] == 3 and rows[0]["queries_per_s"] > 0 and rows[0]["bank_gb_per_s"] > 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Text queries (psljax/text_queries.py): the fallback parser and the query arithmetic.
+
+from psljax import text_queries as tq  # noqa: E402
+
+
+@pytest.mark.parametrize("text,want", [
+    ("a beige leather sofa", [(("beige", "leather"), "sofa")]),
+    ("a small red plastic chair", [(("small", "red", "plastic"), "chair")]),
+    ("The plant made of the black pot and grayish-white branches, near four white chairs.",
+     [((), "plant"), (("black",), "pot"), (("grayish-white",), "branches"), (("white",), "chairs")]),
+    ("A large navy fabric bed with two soft pillows", [(("large", "navy", "fabric"), "bed"),
+                                                      (("soft",), "pillows")]),
+])
+def test_rule_parser_bindings(text, want):
+    assert tq.attribute_bindings(text, tagger="rules") == want
+
+
+def test_bindings_text_and_prompts():
+    assert tq.bindings_text("It is a beige leather sofa with wooden legs.", "rules") == \
+        "beige leather sofa, wooden legs"
+    assert tq.bindings_text("is of", "rules") == "is of"
+    assert tq.object_prompt("tv_monitor") == "Find a tv monitor."
+    assert tq.object_prompt("tv_monitor", "{object}") == "tv monitor"
+    with pytest.raises(ValueError, match="placeholder"):
+        tq.object_prompt("bed", "Find a thing.")
+    with pytest.raises(ValueError, match="tagger"):
+        tq.pos_tag(["a"], tagger="spacy")
+    assert tq.tagger_name() in ("nltk", "rules")
