@@ -100,7 +100,8 @@ def template_mjcf(num_slots: int, agent: AgentConfig = AgentConfig()) -> str:
     return mjcf_document(f"template_{num_slots}", slots, agent_xml(agent, "sphere", CLEARANCE))
 
 
-def make_template(num_slots: int = DEFAULT_SLOTS, agent: AgentConfig = AgentConfig()) -> tuple[mujoco.MjModel, mjx.Model]:
+def make_template(num_slots: int = DEFAULT_SLOTS,
+                  agent: AgentConfig = AgentConfig()) -> tuple[mujoco.MjModel, mjx.Model]:
     """(mj_model, mjx_model) of `template_mjcf`; close over mjx_model inside jit (as an argument
     of a jitted function it recompiles every call)."""
     if not (isinstance(num_slots, int) and num_slots > 0):
@@ -141,7 +142,7 @@ def contact_distance(mjx_model: mjx.Model, geoms: WorldGeoms, xy: jax.Array) -> 
     data = mjx.make_data(model)
     data = data.replace(qpos=jnp.concatenate([xy, jnp.zeros((1,), xy.dtype)]))
     data = mjx.collision(model, mjx.kinematics(model, data))
-    return jnp.min(data._impl.contact.dist)
+    return jnp.min(data._impl.contact.dist)  # mjx 3.17 deprecates data.contact for data._impl.contact
 
 
 def in_collision(mjx_model: mjx.Model, geoms: WorldGeoms, xy: jax.Array) -> jax.Array:
@@ -158,9 +159,10 @@ def move_agent(mjx_model: mjx.Model, geoms: WorldGeoms, pose: AgentPose, action:
     """Apply one discrete action (STOP .. LOOK_DOWN) to one agent: (new pose, collided).
 
     MOVE_FORWARD: xy += forward_step * (cos yaw, sin yaw) unless MJX finds contact there, then the
-    pose is unchanged and collided is True. Only the end position is checked, which cannot skip
-    an obstacle while forward_step < 2 * radius (checked). TURN_LEFT/RIGHT: yaw +-= turn (wrapped to [-pi, pi)).
-    LOOK_UP/DOWN: pitch +-= tilt, clipped to +-pitch_limit. STOP: nothing.
+    pose is unchanged and collided is True; only the end position is checked, which cannot skip an
+    obstacle while forward_step < 2 * radius (checked). TURN_LEFT/RIGHT: yaw +-= turn, wrapped to
+    [-pi, pi). LOOK_UP/DOWN: pitch +-= tilt, clipped to +-pitch_limit. STOP: nothing.
+    Call inside jit with mjx_model closed over; vmap over agents (geoms gathered per agent).
     """
     if agent.forward_step >= 2 * agent.radius:
         raise ValueError(f"agent.forward_step = {agent.forward_step} >= 2 * agent.radius: a step could jump over a "
