@@ -1,0 +1,60 @@
+"""The one source of truth for REFERENCE.md's values: the paper-scale PSL recipe.
+
+Every recipe starts from `base_config()` and overrides what it changes. Sections:
+agent (psljax.networks.AgentConfig), clip (the frozen VLM), env (houses, task, camera),
+store (goal-view selection, paper Eq. 1), ppo, augment, log.
+"""
+from ml_collections import ConfigDict
+
+
+def base_config() -> ConfigDict:
+    c = ConfigDict()
+    c.name = "psl"
+    c.seed = 0
+    c.total_steps = 1_000_000_000          # 1G env steps (paper)
+    c.distributed = False                  # jax.distributed.initialize() for several hosts
+
+    c.agent = ConfigDict(dict(
+        kind="psl",                        # psl | zson | semantic_only | layout_only
+        encoder="resnet50", encoder_width=32, encoder_groups=16, encoder_size=128,
+        embed_dim=128,                     # z_O: ResNet -> 128 linear
+        spm_hidden=(1024,), spm_out=1024,  # SPM output 1024: best of {256, 1024, 2048} (paper ablation)
+        action_embed=32, core="lstm", core_hidden=512, core_layers=2,
+        dtype="float32",
+    ))
+    c.clip = ConfigDict(dict(name="RN50", pretrained="openai", seed=0, dtype="float32"))
+
+    c.env = ConfigDict(dict(
+        houses="train:800",                # split:count of procedural houses (envs.scene.house_seeds)
+        num_rooms=0,                       # 0: drawn per house (3..6)
+        num_goals=32,                      # goal pool per house
+        goal_seed=0,
+        reward_type="psl",                 # psl: yaw-only angle terms (PRR); zson: full rotation
+        max_steps=500,
+        image_size=128,                    # rendered square frame (px); CLIP resizes to its own size
+        hfov_deg=79.0,
+        min_geodesic=1.0, max_geodesic=10.0,
+        goal_rgb=False,                    # layout_only agents need the goal image
+        goal_store="",                     # .npz from `python -m psljax.goal_store build`; "" builds one
+    ))
+    c.store = ConfigDict(dict(
+        gvs=True,                          # entropy-minimised goal view selection (paper Eq. 1)
+        pitches_deg=(0.0, -30.0, 30.0),    # PRR circles; (0.0,) without perspective relaxation
+        num_yaws=12, num_keep=10, image_size=224, temperature=0.0,  # 0: the CLIP's logit scale
+    ))
+    # ZSON ImageNav PPO recipe (REFERENCE.md)
+    c.ppo = ConfigDict(dict(
+        num_envs=32, rollout_len=64, epochs=2, num_minibatches=2,
+        gamma=0.99, gae_lambda=0.95, clip_eps=0.2, clip_value_loss=True,
+        entropy_coef=0.01, value_coef=0.5,
+        lr=2.25e-4, adam_eps=1e-5, weight_decay=1e-6, max_grad_norm=0.2,
+        normalize_advantages=False,
+        updates_per_chunk=10,              # updates per compiled chunk (one host round trip)
+    ))
+    c.augment = ConfigDict(dict(enabled=True, jitter=0.3, pad=4))
+    c.log = ConfigDict(dict(
+        checkpoint_every=10_000_000,       # env steps (paper: every 10M)
+        keep_checkpoints=5,
+        tensorboard=True,
+    ))
+    return c

@@ -1,0 +1,135 @@
+"""From a config to the things training runs on: the frozen CLIP, the houses, the goal-view store
+and the NavEnv. Host-side set-up shared by train.py and the benchmark; checks inputs (house
+spec, store file, CLIP model) with errors naming the config field, before anything compiles.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import nav_env
+from envs.config import AgentConfig, CameraConfig, TaskConfig
+from envs.scene import generate_house, house_seeds
+from psljax import goal_store as gs
+from psljax.clip import CLIP_LOADERS, bundle_from_torch, encode_image, load_clip, register_clip_loader
+
+# A miniature random-weight CLIP (ModifiedResNet image tower, 32-d), for CPU recipes and tests:
+# no download, builds in a second. Its embeddings carry no semantics.
+TINY_CLIP_CONFIG = {"embed_dim": 32, "vision_cfg": {"layers": [1, 1, 1, 1], "width": 8, "head_width": 16,
+                                                    "image_size": 32},
+                    "text_cfg": {"context_length": 16, "width": 32, "heads": 2, "layers": 1}}
+
+
+def _tiny_clip(pretrained=None, seed: int = 0, dtype=jnp.float32):
+    import open_clip
+    import torch
+
+    if pretrained is not None:
+        raise ValueError(f"clip.pretrained = {pretrained!r}: the 'tiny-rn' CLIP has random weights only (None)")
+    torch.manual_seed(seed)
+    model = open_clip.CLIP(**TINY_CLIP_CONFIG).eval()
+    return bundle_from_torch(model, TINY_CLIP_CONFIG, f"tiny-rn/random-seed{seed}", tokenizer_name="RN50", dtype=dtype)
+
+
+if "tiny-rn" not in CLIP_LOADERS:
+    register_clip_loader("tiny-rn", _tiny_clip)
+
+
+class Experiment(NamedTuple):
+    env: nav_env.NavEnv
+    clip: Any                       # CLIPBundle
+    clip_fn: Callable               # (image params, rgb (B, H, W, 3) in [0, 1]) -> (B, D)
+    store: gs.GoalViewStore
+    house_seeds: list
+
+
+def parse_houses(spec: str) -> list[int]:
+    """'split:count' or 'split:offset:count' -> house seeds (env.houses)."""
+    parts = str(spec).split(":")
+    try:
+        if len(parts) == 2:
+            return house_seeds(parts[0], int(parts[1]))
+        if len(parts) == 3:
+            return house_seeds(parts[0], int(parts[2]), int(parts[1]))
+    except ValueError as err:
+        raise ValueError(f"env.houses = {spec!r}: {err}") from err
+    raise ValueError(f"env.houses = {spec!r}: expected 'split:count' or 'split:offset:count', e.g. 'train:4'")
+
+
+def task_config(config) -> TaskConfig:
+    e = config.env
+    return TaskConfig(max_steps=int(e.max_steps), min_geodesic=float(e.min_geodesic), max_geodesic=float(e.max_geodesic))
+
+
+def camera_config(config) -> CameraConfig:
+    return CameraConfig(height=int(config.env.image_size), width=int(config.env.image_size),
+                        hfov_deg=float(config.env.hfov_deg))
+
+
+def load_vlm(config):
+    """The frozen CLIP bundle named by config.clip."""
+    c = config.clip
+    return load_clip(c.name, c.pretrained, seed=int(c.seed), dtype=jnp.dtype(c.dtype))
+
+
+def store_settings(config, clip) -> gs.StoreSettings:
+    s = config.store
+    temperature = float(s.temperature) or gs.clip_temperature(clip)
+    return gs.StoreSettings(clip_id=clip.model_id, temperature=temperature, image_size=int(s.image_size),
+                            num_yaws=int(s.num_yaws), pitches_deg=tuple(s.pitches_deg), num_keep=int(s.num_keep),
+                            gvs=bool(s.gvs), goal_seed=int(config.env.goal_seed))
+
+
+def goal_store(config, clip, seeds: list, cache_dir: str) -> gs.GoalViewStore:
+    """config.env.goal_store if set (checked against the CLIP model and store settings), else the
+    store built (once, resumably) under cache_dir for these houses and settings."""
+    settings = store_settings(config, clip)
+    path = config.env.goal_store
+    if path:
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"env.goal_store = {path!r}: no such file (build one with "
+                                    f"`python -m psljax.goal_store build`, or set it to '' to build it here)")
+        store = gs.load_goal_store(path, clip_id=clip.model_id, settings=settings)
+    else:
+        key = json.dumps([settings.to_json(), list(seeds), int(config.env.num_goals), int(config.env.num_rooms)])
+        tag = hashlib.sha256(key.encode()).hexdigest()[:16]
+        path = os.path.join(cache_dir, f"store-{tag}.npz")
+        if not os.path.exists(path):
+            gs.build_store(seeds, clip, settings, path, num_goals=int(config.env.num_goals),
+                           make_scene=lambda s: make_house(config, s))
+        store = gs.load_goal_store(path, clip_id=clip.model_id, settings=settings)
+    if store.house_seeds.tolist() != list(seeds):
+        raise ValueError(f"env.goal_store {path}: houses {store.house_seeds.tolist()[:8]}... are not env.houses "
+                         f"{config.env.houses!r} ({list(seeds)[:8]}...)")
+    return store
+
+
+def make_house(config, seed: int):
+    rooms = int(config.env.num_rooms)
+    return generate_house(int(seed), num_rooms=rooms if rooms > 0 else None)
+
+
+def build(config, cache_dir: str = ".cache") -> Experiment:
+    """CLIP, houses, goal-view store and NavEnv for `config` (host work; nothing is compiled)."""
+    seeds = parse_houses(config.env.houses)
+    clip = load_vlm(config)
+    store = goal_store(config, clip, seeds, cache_dir)
+    task = task_config(config)
+    houses = nav_env.build_houses([make_house(config, s) for s in seeds], int(config.env.num_goals),
+                                  seed=int(config.env.goal_seed), task=task)
+    env = nav_env.NavEnv(houses, store.goal_views(houses.space), reward_type=config.env.reward_type, task=task,
+                         agent=AgentConfig(), camera=camera_config(config), goal_rgb=bool(config.env.goal_rgb))
+    clip_fn = lambda params, rgb: encode_image(clip, params, rgb)  # noqa: E731
+    return Experiment(env, clip, clip_fn, store, seeds)
+
+
+def frozen_params(experiment: Experiment, config):
+    """The frozen tower's params the trainer passes through (None when the agent reads no z_s)."""
+    from psljax.networks import agent_config
+    return experiment.clip.params["image"] if "z_s" in agent_config(config.agent).inputs else None

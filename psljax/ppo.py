@@ -1,0 +1,360 @@
+"""Recurrent PPO in one compiled program (PureJaxRL's `make_train`, habitat/ZSON's loss).
+
+`make_train(config, env, clip_fn, mesh)` returns a `Trainer`:
+  init(key, frozen) -> Runner            the whole training state (params, Adam state, envs, RNG)
+  update_chunk(runner, frozen) -> (runner, m)   K = ppo.updates_per_chunk updates (rollout + PPO
+                                         epochs) in one jit; m holds per-update metrics (K,)
+  train(key, frozen) -> (runner, m)      init + every update, one pure function (jit it whole)
+`frozen` is the frozen CLIP image tower's params (None for agents without z_s): an argument, not
+a closed-over constant (RN50 would be 400 MB of program constants), never in the optimiser.
+The Python outer loop (train.py) only calls `update_chunk`, logs and checkpoints.
+
+Per update: a `lax.scan` of `rollout_len` steps over vmapped environments; GAE (Eq. below); then
+`epochs` passes over `num_minibatches` minibatches of WHOLE environment sequences, the recurrent
+state at each sequence start taken from the rollout, re-run with the episode-start resets.
+
+  delta_t = r_t + gamma * V_next_t - V(s_t),  V_next_t = V(s_{t+1}) if not done_t,
+            B_t if truncated_t (time limit: bootstrap), 0 if terminated_t
+  A_t = delta_t + gamma * lambda * (1 - done_t) * A_{t+1},   R_t = A_t + V(s_t)
+  L = -E[min(rho A, clip(rho, 1 +- eps) A)] + c_v * 0.5 E[max((V - R)^2, (V_clip - R)^2)] - c_e H
+with rho = pi/pi_old and V_clip = V_old + clip(V - V_old, +-eps). Advantages are not normalised
+(ZSON). Adam(lr, eps) with L2 weight decay added to the clipped gradient (torch Adam semantics).
+
+Many devices: the env axis of every per-env array is sharded over the 'data' axis of `mesh`,
+params and optimiser state are replicated; the loss is a mean over the global minibatch, so jit
+inserts the gradient all-reduce. Minibatches take an equal share of envs from each of the
+`num_shards` contiguous env blocks (one per device), shuffled within the block, so no trajectory
+crosses devices; for a given num_shards the update is the same on any number of devices.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from psljax import augment as augment_lib
+from psljax import networks
+
+
+
+# ----------------------------------------------------------------------------- pure PPO pieces
+def gae(reward, value, done, truncation, bootstrap_value, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation over a rollout (module docstring).
+
+    reward, value, done, truncation, bootstrap_value: (T, N); last_value: (N,) = V(s_T).
+    truncation marks steps that ended by the time limit (done and not terminated);
+    bootstrap_value holds the value to bootstrap from there (ideally V(final pre-reset obs)). Returns (advantages, returns), (T, N).
+    """
+    done = done.astype(jnp.float32)
+    next_value = jnp.concatenate([value[1:], last_value[None]], axis=0)
+    next_value = jnp.where(done > 0, jnp.where(truncation > 0, bootstrap_value, 0.0), next_value)
+    delta = reward + gamma * next_value - value
+
+    def back(adv, x):
+        d, dn = x
+        adv = d + gamma * lam * (1.0 - dn) * adv
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(last_value), (delta, done), reverse=True)
+    return adv, adv + value
+
+
+def ppo_loss(logits, value, action, old_logp, old_value, advantage, target, clip_eps: float,
+             value_coef: float, entropy_coef: float, clip_value: bool = True):
+    """Clipped PPO objective (module docstring); all inputs (..., ) per sample, logits (..., A).
+
+    Returns (total loss, dict of policy_loss, value_loss, entropy, approx_kl, clip_frac)."""
+    logp_all = jax.nn.log_softmax(logits)
+    logp = jnp.take_along_axis(logp_all, action[..., None], axis=-1)[..., 0]
+    log_ratio = logp - old_logp
+    ratio = jnp.exp(log_ratio)
+    policy_loss = -jnp.mean(jnp.minimum(ratio * advantage,
+                                        jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * advantage))
+    v_err = (value - target) ** 2
+    if clip_value:
+        v_clip = old_value + jnp.clip(value - old_value, -clip_eps, clip_eps)
+        v_err = jnp.maximum(v_err, (v_clip - target) ** 2)
+    value_loss = 0.5 * jnp.mean(v_err)
+    entropy = jnp.mean(-jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1))
+    total = policy_loss + value_coef * value_loss - entropy_coef * entropy
+    return total, {
+        "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
+        "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
+        "clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32)),
+    }
+
+
+def minibatch_indices(key, num_envs: int, num_minibatches: int, num_shards: int):
+    """Env indices of each minibatch, (M, N / M): envs split into `num_shards` contiguous blocks,
+    each block shuffled with its own key, minibatch m taking the m-th slice of every block."""
+    per_block = num_envs // num_shards
+    perms = jax.vmap(lambda k: jax.random.permutation(k, per_block))(jax.random.split(key, num_shards))
+    idx = perms + per_block * jnp.arange(num_shards)[:, None]
+    idx = idx.reshape(num_shards, num_minibatches, per_block // num_minibatches)
+    return jnp.swapaxes(idx, 0, 1).reshape(num_minibatches, -1)
+
+
+def make_optimizer(ppo) -> optax.GradientTransformation:
+    """Global-norm clip, L2 weight decay added to the gradient, Adam (torch.optim.Adam semantics)."""
+    return optax.chain(
+        optax.clip_by_global_norm(ppo.max_grad_norm),
+        optax.add_decayed_weights(ppo.weight_decay),
+        optax.scale_by_adam(eps=ppo.adam_eps),
+        optax.scale(-ppo.lr),
+    )
+
+
+# ----------------------------------------------------------------------------- training state
+@flax.struct.dataclass
+class Learner:
+    """Replicated part of the training state."""
+
+    params: Any
+    opt_state: Any
+    key: jax.Array
+    update_step: jax.Array   # int32 ()
+    env_steps: jax.Array     # float32 (), env steps consumed so far (float: exceeds int32 range)
+
+
+@flax.struct.dataclass
+class Actors:
+    """Per-env part (leading axis N, sharded over devices)."""
+
+    env_state: Any
+    carry: Any               # recurrent state before the current obs
+    prev_action: jax.Array   # (N,) int32
+    first: jax.Array         # (N,) bool: the current obs starts an episode
+
+
+@flax.struct.dataclass
+class Runner:
+    learner: Learner
+    actors: Actors
+
+
+class Transition(NamedTuple):
+    """One rollout step of every env (leading (T, N) once stacked)."""
+
+    obs: dict                # what the agent reads: env obs (uint8 frames), z_s, prev_action, first
+    aug_key: jax.Array       # (N, 2) uint32 key data of each env's augmentation draw
+    action: jax.Array
+    logp: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    truncation: jax.Array
+
+
+class Trainer(NamedTuple):
+    agent: networks.NavAgent
+    init: Callable
+    update_chunk: Callable
+    train: Callable
+    steps_per_update: int
+    num_updates: int
+    shardings: Any
+
+
+def check_config(config, num_devices: int) -> None:
+    """Raise ValueError naming the field if the PPO batch cannot be laid out on the devices."""
+    p = config.ppo
+    for name in ("num_envs", "rollout_len", "epochs", "num_minibatches", "updates_per_chunk"):
+        v = p[name]
+        if not isinstance(v, int) or v <= 0:
+            raise ValueError(f"ppo.{name} = {v!r}: must be a positive integer")
+    if p.num_envs < num_devices or p.num_envs % num_devices:
+        raise ValueError(f"ppo.num_envs = {p.num_envs} does not divide over {num_devices} devices")
+    per_device = p.num_envs // num_devices
+    if per_device % p.num_minibatches:
+        raise ValueError(f"ppo.num_minibatches = {p.num_minibatches} does not divide the "
+                         f"{per_device} environments on each of {num_devices} devices "
+                         f"(ppo.num_envs = {p.num_envs})")
+    if not (0 < p.gamma <= 1 and 0 <= p.gae_lambda <= 1):
+        raise ValueError(f"ppo.gamma = {p.gamma}, ppo.gae_lambda = {p.gae_lambda}: must be in (0, 1] and [0, 1]")
+
+
+def make_mesh(devices=None) -> Mesh:
+    """1-D device mesh with axis 'data' over the given (default: all) devices."""
+    return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("data",))
+
+
+def episode_means(metrics: dict) -> dict:
+    """Host side: per-update sums from `update_chunk` -> means. 'episode/<m>' are sums over the
+    episodes that ended in the update (divided by 'episode/count'); 'step/<m>' are means already."""
+    count = np.asarray(metrics["episode/count"], np.float64)
+    out = {}
+    for k, v in metrics.items():
+        v = np.asarray(v, np.float64)
+        if k.startswith("episode/") and k != "episode/count":
+            out[k] = np.where(count > 0, v / np.maximum(count, 1), np.nan)
+        else:
+            out[k] = v
+    return out
+
+
+def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None = None,
+               num_shards: int | None = None) -> Trainer:
+    """Build the trainer (module docstring). Checks everything it can before any compilation.
+
+    env: NavEnv-like with pure per-env `reset(key)` / `step(state, action)` (vmapped here) that
+      auto-resets at episode end (brax convention: `reward`, `done`, `metrics` of the finished
+      episode, `obs` of the new one) and sets info['truncation'] at the time limit. NavEnv keeps
+      no terminal observation, so a truncated step bootstraps from V(s_t), the value of its own
+      observation, in place of V(s_{t+1}).
+    clip_fn(frozen, rgb (B, H, W, 3) float in [0, 1]) -> (B, D): the frozen CLIP image tower, for
+      agent kinds that read z_s (computed once in the rollout, stored, never differentiated).
+    mesh: devices the envs are sharded over (default: all). num_shards: minibatch blocks
+      (default: the mesh size; pass it to reproduce a multi-device update on one device).
+    """
+    mesh = mesh if mesh is not None else make_mesh()
+    num_devices = mesh.devices.size
+    check_config(config, num_devices)
+    p = config.ppo
+    n = p.num_envs
+    num_shards = num_shards or num_devices
+    if n % num_shards or (n // num_shards) % p.num_minibatches:
+        raise ValueError(f"num_shards = {num_shards} with ppo.num_minibatches = {p.num_minibatches} "
+                         f"does not divide ppo.num_envs = {n}")
+    acfg = networks.agent_config(config.agent)
+    if "z_s" in acfg.inputs and clip_fn is None:
+        raise ValueError(f"agent.kind = {acfg.kind!r} reads the CLIP observation embedding z_s: "
+                         "make_train needs clip_fn")
+    agent = networks.NavAgent(acfg)
+    tx = make_optimizer(p)
+    steps_per_update = n * p.rollout_len
+    num_updates = max(1, int(config.total_steps) // steps_per_update)
+    aug = config.augment
+
+    # One env state's shapes, traced without compiling, to check the observation contract.
+    state_shape = jax.eval_shape(env.reset, jax.random.key(0))
+    env_keys = tuple(k for k in ("rgb", "goal", "goal_rgb") if k in acfg.inputs or (k == "rgb" and "z_s" in acfg.inputs))
+    missing = sorted(set(env_keys) - set(state_shape.obs))
+    if missing:
+        raise ValueError(f"agent.kind = {acfg.kind!r} needs observation keys {missing}; the env "
+                         f"provides {sorted(state_shape.obs)}")
+    if "truncation" not in state_shape.info:
+        raise ValueError(f"env info must hold 'truncation' (time-limit flag); it has {sorted(state_shape.info)}")
+    metric_names = tuple(sorted(state_shape.metrics))
+    step_metrics = tuple(k for k in metric_names if k.startswith("reward/"))     # per-step terms
+    final_metrics = tuple(k for k in metric_names if k not in step_metrics)      # read at episode end
+
+    replicated = NamedSharding(mesh, P())
+    sharded = NamedSharding(mesh, P("data"))
+
+    def to_float(frames):
+        return frames.astype(jnp.float32) / 255.0 if frames.dtype == jnp.uint8 else frames.astype(jnp.float32)
+
+    def observe(frozen, env_obs, prev_action, first):
+        """What a Transition stores of one step: (N, ...) arrays."""
+        obs = {k: env_obs[k] for k in env_keys}
+        obs.update(prev_action=prev_action, first=first)
+        if "z_s" in acfg.inputs:
+            obs["z_s"] = jax.lax.stop_gradient(clip_fn(frozen, to_float(env_obs["rgb"]))).astype(jnp.float32)
+        return obs
+
+    def agent_inputs(obs, aug_key):
+        """Stored obs (T, N, ...) and augmentation key data (T, N, 2) -> NavAgent inputs."""
+        x = {"prev_action": obs["prev_action"], "first": obs["first"]}
+        x.update({k: obs[k] for k in ("z_s", "goal") if k in acfg.inputs})
+        for k in ("rgb", "goal_rgb"):
+            if k in acfg.inputs:
+                x[k] = to_float(obs[k])
+        if "rgb" in acfg.inputs and aug.enabled:
+            x["rgb"] = augment_lib.augment(jax.random.wrap_key_data(aug_key), x["rgb"], aug.jitter, aug.pad)
+        return x
+
+    def act(params, frozen, actors: Actors, key):
+        """Policy on the current obs: (stored obs, key data, new carry, logits (N, A), value (N,))."""
+        obs = observe(frozen, actors.env_state.obs, actors.prev_action, actors.first)
+        aug_key = jax.random.key_data(jax.random.split(key, n))
+        carry, logits, value = agent.apply(params, agent_inputs(jax.tree.map(lambda a: a[None], obs),
+                                                                aug_key[None]), actors.carry)
+        return obs, aug_key, carry, logits[0], value[0]
+
+    def init(key, frozen) -> Runner:
+        k_env, k_par, k_run = jax.random.split(key, 3)
+        actors = Actors(jax.vmap(env.reset)(jax.random.split(k_env, n)), agent.initial_carry(n),
+                        jnp.zeros((n,), jnp.int32), jnp.ones((n,), bool))
+        obs = observe(frozen, actors.env_state.obs, actors.prev_action, actors.first)
+        inputs = agent_inputs(jax.tree.map(lambda a: a[None], obs),
+                              jax.random.key_data(jax.random.split(k_par, n))[None])
+        params = agent.init(k_par, inputs, actors.carry)
+        learner = Learner(params, tx.init(params), k_run, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32))
+        return Runner(learner, actors)
+
+    def rollout(params, frozen, actors: Actors, key):
+        def step(a: Actors, k):
+            k_aug, k_act = jax.random.split(k)
+            obs, aug_key, carry, logits, value = act(params, frozen, a, k_aug)
+            action = jax.random.categorical(k_act, logits).astype(jnp.int32)
+            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+            s = jax.vmap(env.step)(a.env_state, action)
+            done = s.done > 0
+            trunc = jnp.logical_and(done, s.info["truncation"] > 0)
+            stats = {"episode/count": done.astype(jnp.float32)}
+            stats.update({f"episode/{m}": jnp.where(done, s.metrics[m], 0.0) for m in final_metrics})
+            stats.update({f"step/{m}": s.metrics[m] / steps_per_update for m in step_metrics})
+            tr = Transition(obs, aug_key, action, logp, value, s.reward.astype(jnp.float32), done, trunc)
+            return Actors(s, carry, action, done), (tr, jax.tree.map(jnp.sum, stats))
+
+        last, (traj, stats) = jax.lax.scan(step, actors, jax.random.split(key, p.rollout_len))
+        return last, traj, jax.tree.map(jnp.sum, stats)
+
+    def loss_fn(params, carry0, mb: Transition, adv, target):
+        _, logits, value = agent.apply(params, agent_inputs(mb.obs, mb.aug_key), carry0)
+        return ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, p.clip_eps,
+                        p.value_coef, p.entropy_coef, p.clip_value_loss)
+
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def update(runner: Runner, frozen):
+        lr: Learner = runner.learner
+        key, k_roll, k_last, k_epochs = jax.random.split(lr.key, 4)
+        carry0 = runner.actors.carry
+        actors, traj, stats = rollout(lr.params, frozen, runner.actors, k_roll)
+        last_value = act(lr.params, frozen, actors, k_last)[4]
+        adv, target = gae(traj.reward, traj.value, traj.done, traj.truncation, traj.value, last_value,
+                          p.gamma, p.gae_lambda)
+        if p.normalize_advantages:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+
+        def epoch(c, k):
+            def minibatch(c, idx):
+                params, opt_state = c
+                take = lambda x: jnp.take(x, idx, axis=1)  # noqa: E731
+                mb = jax.tree.map(take, traj)
+                c0 = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), carry0)
+                (loss, aux), grads = grad_fn(params, c0, mb, take(adv), take(target))
+                updates, opt_state = tx.update(grads, opt_state, params)
+                aux = dict(aux, loss=loss, grad_norm=optax.global_norm(grads))
+                return (optax.apply_updates(params, updates), opt_state), aux
+
+            return jax.lax.scan(minibatch, c, minibatch_indices(k, n, p.num_minibatches, num_shards))
+
+        (params, opt_state), losses = jax.lax.scan(epoch, (lr.params, lr.opt_state),
+                                                   jax.random.split(k_epochs, p.epochs))
+        learner = Learner(params, opt_state, key, lr.update_step + 1, lr.env_steps + steps_per_update)
+        metrics = {f"loss/{k}": jnp.mean(v) for k, v in losses.items()}
+        metrics.update(stats)
+        metrics.update({"value_mean": traj.value.mean(), "reward_mean": traj.reward.mean(),
+                        "env_steps": learner.env_steps, "update_step": learner.update_step})
+        return Runner(learner, actors), metrics
+
+    # A pytree prefix: every learner leaf replicated, every per-env leaf split over 'data'.
+    runner_sharding = Runner(replicated, sharded)
+
+    def chunk(runner, frozen):
+        return jax.lax.scan(lambda r, _: update(r, frozen), runner, None, length=p.updates_per_chunk)
+
+    def train(key, frozen):
+        return jax.lax.scan(lambda r, _: update(r, frozen), init(key, frozen), None, length=num_updates)
+
+    update_chunk = jax.jit(chunk, in_shardings=(runner_sharding, replicated),
+                           out_shardings=(runner_sharding, replicated), donate_argnums=0)
+    init_jit = jax.jit(init, out_shardings=runner_sharding)
+    return Trainer(agent, init_jit, update_chunk, train, steps_per_update, num_updates, runner_sharding)
