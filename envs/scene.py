@@ -366,16 +366,18 @@ def house_seeds(split: str, n: int, offset: int = 0) -> list[int]:
 # join the rooms along a random spanning tree of that adjacency (plus a few extra doors). Each
 # room's wall lies on its side of the shared line (WALL_T / 2 thick), exterior walls straddle the
 # line (WALL_T thick), so every room's free interior is its rect shrunk by WALL_T / 2. Furniture
-# is placed by room-type rules, against walls mostly, never over doorway zones or the room centre,
-# and only where a 0.05 m raster of the room shows that its doorways and centre stay connected for
-# an agent of radius AgentConfig.radius.
+# is placed by room-type rules, against walls mostly, never over doorway zones, and only where a
+# 0.05 m raster of the room shows that its doorways stay connected, through a free region of at
+# least MIN_FREE_FRACTION of the room, for an agent of radius AgentConfig.radius. (Room centres
+# are not kept free: a double bed or a dining table may stand there.)
 
 WALL_T = 0.1            # m, full wall thickness
 DOOR_HEIGHT = 2.1       # m, underside of a doorway's lintel
 DOOR_WIDTHS = (0.9, 1.0, 1.1)
 DOOR_EDGE_MIN = 1.6     # m of shared wall needed for a doorway
 DOOR_ZONE = 0.6         # m kept free on both sides of a doorway
-CENTRE_ZONE = 0.3       # m, half side of the square kept free at a room's centre
+MIN_FREE_FRACTION = 0.3  # of a room's cells reachable from its doorways
+TALL = 1.2              # m: furniture taller than this stays out of the way of windows
 WINDOW_TOP = 2.0        # m
 WINDOW_SILLS = (0.8, 0.9)
 GLASS_RGB = (0.70, 0.85, 0.95)
@@ -527,15 +529,17 @@ def _shared_edges(rects) -> list[tuple[int, int, bool, float, float, float]]:
     return edges
 
 
+# Room types drawn without replacement with these weights (repeats allow a second bedroom etc.).
+_TYPE_POOL = ("living room", "bedroom", "bathroom", "kitchen", "office", "dining room", "bedroom", "bathroom",
+              "office", "bedroom")
+_TYPE_WEIGHTS = np.array([4.0, 4.0, 3.5, 3.0, 1.5, 1.5, 1.5, 1.0, 0.5, 0.5])
+
+
 def _room_types(rng, rects, hallway: int | None) -> list[str]:
     """Types per rect: bathrooms take the smallest rooms, the living room the largest."""
     main = [i for i in range(len(rects)) if i != hallway]
-    base = ["living room", "bedroom", "kitchen", "bathroom"]
-    if len(main) <= len(base):
-        kinds = list(rng.choice(base, len(main), replace=False))
-    else:
-        extra = ["dining room", "office", "bedroom", "bathroom", "office", "bedroom"]
-        kinds = base + list(rng.choice(extra, len(main) - len(base), replace=False))
+    pick = rng.choice(len(_TYPE_POOL), len(main), replace=False, p=_TYPE_WEIGHTS / _TYPE_WEIGHTS.sum())
+    kinds = [_TYPE_POOL[i] for i in pick]
     area = {i: (rects[i][2] - rects[i][0]) * (rects[i][3] - rects[i][1]) for i in main}
     by_area = sorted(main, key=lambda i: area[i])
     types: dict[int, str] = {}
@@ -836,7 +840,6 @@ def _room_plan(room: Room, doors, windows) -> _RoomPlan:
                      and abs(_side(room.rect, k)[0] - line) < 1e-6)
             mine.append((k, c, w))
     keepout = [_side_zone(room, k, c - w / 2 - 0.1, c + w / 2 + 0.1, WALL_T / 2 + DOOR_ZONE) for k, c, w in mine]
-    keepout.append(((x0 + x1) / 2, (y0 + y1) / 2, CENTRE_ZONE, CENTRE_ZONE, 0.0))
     window_zone = [_side_zone(room, k, s - 0.05, e + 0.05, WALL_T / 2 + 0.45)
                    for r, k, s, e, _ in windows if r == room.room_id]
     cell = GRID_CELL
@@ -853,8 +856,7 @@ def _room_plan(room: Room, doors, windows) -> _RoomPlan:
             if kk == k:
                 opening |= (along > c - w / 2) & (along < c + w / 2)
         occupied |= band[k] & ~opening
-    points = [((x0 + x1) / 2, (y0 + y1) / 2)]
-    points += [_to_world(_side(room.rect, k)[0], c, half + 0.3, k) for k, c, w in mine]
+    points = [_to_world(_side(room.rect, k)[0], c, half + 0.3, k) for k, c, w in mine]
     probes = [(min(int((py - y0) / cell), len(gy) - 1), min(int((px - x0) / cell), len(gx) - 1)) for px, py in points]
     return _RoomPlan(room, mine, keepout, window_zone, [], grid_x, grid_y, occupied, probes, {}, [])
 
@@ -867,11 +869,13 @@ def _raster(plan: _RoomPlan, r) -> np.ndarray:
 
 
 def _navigable(plan: _RoomPlan, occupied: np.ndarray) -> bool:
-    """True when every probe cell (centre, doorways) is clear for the agent and in one component."""
+    """True when the doorway probe cells are clear for the agent and in one component that covers
+    at least MIN_FREE_FRACTION of the room."""
     clear = scipy.ndimage.distance_transform_edt(~occupied) * GRID_CELL > AgentConfig.radius + 0.04
     labels, _ = scipy.ndimage.label(clear)
     first = labels[plan.probes[0]]
-    return first > 0 and all(labels[p] == first for p in plan.probes)
+    return bool(first > 0 and all(labels[p] == first for p in plan.probes)
+                and (labels == first).sum() >= MIN_FREE_FRACTION * labels.size)
 
 
 def _inside(plan: _RoomPlan, r) -> bool:
@@ -931,7 +935,7 @@ def _place(rng, plan: _RoomPlan, members: list[_Member], placement: str, ref: st
     jitter = _YAW_JITTER.get(name, 0.0) if len(members) == 1 else 0.0
     for side, along, ax, ay, ayaw in _candidates(rng, plan, placement, ref, ext, jitter, tries):
         rects = [_footprint(m, ax, ay, ayaw) for m in floor]
-        tall = [m.design.height > min(WINDOW_SILLS) - 0.05 for m in floor]
+        tall = [m.design.height > TALL for m in floor]
         if not all(_inside(plan, r) for r in rects):
             continue
         if any(_overlap(r, q, 0.03) for r in rects for q in plan.footprints + plan.keepout):
@@ -981,9 +985,10 @@ def _window_object(oid: int, room: Room, k: int, a: float, b: float, sill: float
 
 def _furnish(rng, plan: _RoomPlan, density: float, used: dict) -> None:
     for name, placement, required, ref in _ROOM_RULES[plan.room.room_type]:
-        if required or rng.random() < density:
-            members = _group(rng, name, used)
-            _place(rng, plan, members, placement, ref, name, 60 if required else 25)
+        # A required slot gets fresh draws (other sizes, widths) when one does not fit.
+        for _ in range(3 if required else 1 if rng.random() < density else 0):
+            if _place(rng, plan, _group(rng, name, used), placement, ref, name, 40 if required else 25):
+                break
 
 
 def _check_options(num_rooms, options: dict) -> dict:

@@ -207,13 +207,18 @@ def test_every_room_reachable_through_doorways(houses):
         for i, j, _, _ in doors:
             parent[find(i)] = find(j)
         assert len({find(i) for i in range(len(s.rooms))}) == 1, key
-        # ... and an agent of radius 0.18 m reaches every room centre and doorway from every other.
+        # ... and an agent of radius 0.18 m gets from every doorway to every other, through a free
+        # region that covers a good part of every room.
         free, gx, gy = free_grid(s)
         labels, _ = scipy.ndimage.label(free)
-        cells = [((r.rect[1] + r.rect[3]) / 2, (r.rect[0] + r.rect[2]) / 2) for r in s.rooms]
-        cells += [(xy[1], xy[0]) for _, _, xy, _ in doors]
-        ids = {labels[int(round((y - gy) / CELL)), int(round((x - gx) / CELL))] for y, x in cells}
+        ids = {labels[int(round((y - gy) / CELL)), int(round((x - gx) / CELL))] for _, _, (x, y), _ in doors}
         assert len(ids) == 1 and 0 not in ids, (key, ids)
+        main = labels == ids.pop()
+        X = gx + CELL * np.arange(free.shape[1])[None, :]
+        Y = gy + CELL * np.arange(free.shape[0])[:, None]
+        for r in s.rooms:
+            inside = (X > r.rect[0]) & (X < r.rect[2]) & (Y > r.rect[1]) & (Y < r.rect[3])
+            assert (main & inside).sum() >= 0.25 * inside.sum(), (key, r.room_type)
 
 
 def floor_distance(p, x, y):
