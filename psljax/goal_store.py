@@ -414,3 +414,97 @@ def _usable_shard(path: str, settings: StoreSettings, num_goals: int) -> bool:
         raise ValueError(f"shard {path} has {store.goal_xy.shape[1]} goals, not {num_goals}. "
                          "Delete the shard folder or use another --out.")
     return True
+
+
+# ----------------------------------------------------------------------------------------------
+# The pilot statistic of the paper's Fig. II.
+
+
+def pilot_shares(view_emb, class_emb) -> np.ndarray:
+    """Zero-shot CLIP classification of views: the share (K,) of view_emb (..., D) whose highest
+    cosine among class_emb (K, D) is each class (Fig. II: the 6 categories plus "wall", "room")."""
+    view_emb = np.asarray(view_emb, np.float32).reshape(-1, np.shape(view_emb)[-1])
+    cls = np.asarray(_unit(view_emb) @ _unit(class_emb).T).argmax(axis=1)
+    return np.bincount(cls, minlength=np.shape(class_emb)[0]) / max(len(cls), 1)
+
+
+def pilot_report(stores: Sequence[tuple[str, GoalViewStore]], clip) -> str:
+    """Fig. II table: per class, the share of each store's goal views (e.g. with and without GVS)."""
+    from psljax.text_queries import clip_text_encoder, object_text_query
+
+    classes = tuple(stores[0][1].settings.categories) + PILOT_EXTRA_CLASSES
+    class_emb = object_text_query(clip_text_encoder(clip), classes, stores[0][1].settings.template)
+    cols = []
+    for name, store in stores:
+        if store.settings.clip_id != clip.model_id:
+            raise ValueError(f"store {name} was made with CLIP model {store.settings.clip_id!r}, "
+                             f"but {clip.model_id!r} is loaded")
+        cols.append(pilot_shares(store.embeddings, class_emb))
+    label = lambda st: ("GVS" if st.settings.gvs else "no GVS") + f" ({st.embeddings[..., 0].size} views)"  # noqa: E731
+    lines = [f"{'class':<12}" + "".join(f"{label(st):>22}" for _, st in stores)]
+    for k, c in enumerate(classes):
+        lines.append(f"{c:<12}" + "".join(f"{100 * col[k]:>21.1f}%" for col in cols))
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line.
+
+
+def _load_clip_arg(args):
+    from psljax.clip import load_clip
+    return load_clip(args.clip, args.pretrained or None, seed=args.clip_seed)
+
+
+def _main(argv=None) -> None:
+    import argparse
+
+    from envs.scene import generate_house, house_seeds
+
+    p = argparse.ArgumentParser(prog="python -m psljax.goal_store", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    for name in ("build", "report"):
+        q = sub.add_parser(name)
+        q.add_argument("--clip", default="RN50", help="open_clip model name (or a registered one)")
+        q.add_argument("--pretrained", default="openai", help="tag or checkpoint file; '' for random weights")
+        q.add_argument("--clip-seed", type=int, default=0, help="seed of random weights")
+    b = sub.choices["build"]
+    b.add_argument("--houses", required=True, help="split:count or split:offset:count, e.g. train:32")
+    b.add_argument("--num-rooms", type=int, default=0, help="rooms per house (config env.num_rooms); 0: drawn")
+    b.add_argument("--out", required=True, help="store .npz; shards go to <out>.shards/")
+    b.add_argument("--num-goals", type=int, default=32, help="goal pool per house (config env.num_goals)")
+    b.add_argument("--goal-seed", type=int, default=0, help="config env.goal_seed")
+    b.add_argument("--image-size", type=int, default=224)
+    b.add_argument("--num-yaws", type=int, default=NUM_YAWS)
+    b.add_argument("--pitches", default=",".join(f"{x:g}" for x in PRR_PITCHES_DEG),
+                   help="pitch circles (deg); '0' without perspective relaxation")
+    b.add_argument("--num-keep", type=int, default=NUM_KEEP)
+    b.add_argument("--no-gvs", action="store_true", help="keep ZSON's 4 views instead of the lowest-entropy ones")
+    b.add_argument("--template", default=CATEGORY_TEMPLATE)
+    b.add_argument("--temperature", type=float, default=0.0, help="tau of Eq. 1; 0: the CLIP's logit scale")
+    b.add_argument("--batch-size", type=int, default=64)
+    r = sub.choices["report"]
+    r.add_argument("stores", nargs="+", help="store files, e.g. one built with GVS and one with --no-gvs")
+    args = p.parse_args(argv)
+
+    clip = _load_clip_arg(args)
+    if args.command == "report":
+        print(pilot_report([(path, load_goal_store(path, clip_id=clip.model_id)) for path in args.stores], clip))
+        return
+    split, *numbers = args.houses.split(":")
+    if len(numbers) not in (1, 2) or not all(x.isdigit() for x in numbers):
+        p.error(f"--houses {args.houses!r}: expected split:count or split:offset:count, e.g. train:32")
+    settings = StoreSettings(
+        clip_id=clip.model_id, temperature=args.temperature or clip_temperature(clip), image_size=args.image_size,
+        num_yaws=args.num_yaws, pitches_deg=tuple(float(x) for x in args.pitches.split(",")),
+        num_keep=args.num_keep, gvs=not args.no_gvs, template=args.template, goal_seed=args.goal_seed)
+    seeds = house_seeds(split, int(numbers[-1]), int(numbers[0]) if len(numbers) == 2 else 0)
+    rooms = {"num_rooms": args.num_rooms} if args.num_rooms > 0 else {}
+    built = build_store(seeds, clip, settings, args.out, num_goals=args.num_goals, batch_size=args.batch_size,
+                        make_scene=lambda seed: generate_house(seed, **rooms))
+    print(f"{args.out}: {len(seeds)} houses ({len(built)} built now, {len(seeds) - len(built)} from shards), "
+          f"{settings.views_kept} views per goal")
+
+
+if __name__ == "__main__":
+    _main()

@@ -13,7 +13,7 @@ Part-of-speech tags come from NLTK's averaged perceptron tagger when its data is
 (`nltk.data.find('taggers/averaged_perceptron_tagger_eng')`). Where it is not (it is not on our
 machines and cannot be downloaded there), a rule-based tagger over our world's vocabulary stands
 in: colour, material and size words of `envs.scene` and common attribute words are adjectives,
-category nouns and household nouns are nouns, a closed list of function words keeps its classes,
+the words of `envs.scene`'s object categories and room types and other household nouns are nouns, a closed list of function words keeps its classes,
 and any other word is a noun unless it has an adjective suffix (-ish, -ic, -ous, -ful, -al, -ive,
 -ed); a hyphenated word takes the class of its last part. `tagger_name()` says which one is in use.
 """
@@ -25,23 +25,20 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from envs.scene import COLOR_NAMES, GOAL_CATEGORIES, MATERIALS
+from envs.scene import COLOR_NAMES, MATERIALS, OBJECT_CATEGORIES, ROOM_TYPES, SIZES
 
 DEFAULT_OBJECT_TEMPLATE = "Find a {object}."
 EncodeText = Callable[[Sequence[str]], np.ndarray]  # list of n strings -> (n, D) text embeddings
 
-SIZE_WORDS = ("small", "medium", "large", "big", "tiny", "huge", "tall", "short", "long", "wide",
-              "narrow", "little")
+SIZE_WORDS = SIZES + ("big", "tiny", "huge", "tall", "short", "long", "wide", "narrow", "little")
 OTHER_ADJECTIVES = ("light", "dark", "bright", "pale", "grey", "silver", "golden", "gold", "transparent",
                     "shiny", "matte", "soft", "round", "square", "rectangular", "modern", "old", "new",
                     "striped", "patterned", "plain", "wooden", "metallic", "floral", "checkered", "cream",
                     "grayish", "greyish", "potted", "single", "double", "flat", "low", "high", "clean")
-HOUSEHOLD_NOUNS = ("table", "desk", "lamp", "shelf", "bookshelf", "cabinet", "drawer", "pot", "vase",
-                   "cushion", "pillow", "blanket", "rug", "carpet", "wall", "floor", "window", "door",
-                   "curtain", "sink", "bathtub", "shower", "mirror", "picture", "painting", "frame",
-                   "tv", "monitor", "television", "screen", "couch", "armchair", "stool", "bench",
-                   "leaves", "leaf", "flower", "flowers", "branches", "stand", "legs", "seat", "base",
-                   "room", "corner", "bedroom", "kitchen", "bathroom", "office", "hallway")
+HOUSEHOLD_NOUNS = ("drawer", "pot", "vase", "cushion", "pillow", "blanket", "rug", "carpet", "wall", "floor",
+                   "door", "curtain", "shower", "mirror", "picture", "painting", "frame", "television",
+                   "screen", "couch", "armchair", "stool", "bench", "leaves", "leaf", "flower", "flowers",
+                   "branches", "legs", "seat", "base", "room", "corner")
 _CLOSED = {  # Penn Treebank tags of function words
     **{w: "DT" for w in ("a", "an", "the", "this", "that", "these", "those", "some", "each", "every")},
     **{w: "IN" for w in ("of", "with", "in", "on", "near", "beside", "by", "at", "from", "under", "over",
@@ -66,7 +63,8 @@ def category_words(category: str) -> str:
 @functools.cache
 def _vocabulary() -> tuple[frozenset, frozenset]:
     adjectives = frozenset(COLOR_NAMES) | frozenset(MATERIALS) | frozenset(SIZE_WORDS) | frozenset(OTHER_ADJECTIVES)
-    nouns = frozenset(w for c in GOAL_CATEGORIES for w in category_words(c).split()) | frozenset(HOUSEHOLD_NOUNS)
+    names = OBJECT_CATEGORIES + ROOM_TYPES
+    nouns = frozenset(w for c in names for w in category_words(c).split()) | frozenset(HOUSEHOLD_NOUNS)
     return adjectives, nouns
 
 

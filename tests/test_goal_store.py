@@ -248,3 +248,42 @@ def test_text_queries_match_open_clip(tiny_clip):
     zs = tq.object_text_query(encode, ["chair", "tv_monitor"])
     np.testing.assert_allclose(zs, torch_text(model, ["Find a chair.", "Find a tv monitor."]), atol=1e-4)
     assert tq.object_text_query(encode, "bed", "{object}").shape == (32,)
+
+
+def test_pilot_shares_vs_numpy():
+    rng = np.random.default_rng(6)
+    views, classes = rng.normal(size=(5, 7, 16)), rng.normal(size=(8, 16))
+    unit = lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True)  # noqa: E731
+    winners = [int(np.argmax([unit(v) @ unit(c) for c in classes])) for v in views.reshape(-1, 16)]
+    want = np.array([winners.count(k) for k in range(8)]) / len(winners)
+    np.testing.assert_allclose(gs.pilot_shares(views, classes), want)
+
+
+def test_cli_build_and_report(tiny_clip, tmp_path, capsys):
+    """The CLI on a generated two-room house, with and without GVS, then the Fig. II report."""
+    from envs.scene import house_seeds
+    from psljax.clip import CLIP_LOADERS, register_clip_loader
+
+    register_clip_loader("tiny-test", lambda pretrained, seed, dtype: tiny_clip[1])
+    try:
+        common = ["--clip", "tiny-test", "--pretrained", "", "--houses", "train:1", "--num-goals", "2",
+                  "--num-rooms", "2", "--image-size", "32", "--num-yaws", "4", "--batch-size", "16"]
+        gs._main(["build", *common, "--pitches", "0,30", "--num-keep", "3", "--out", str(tmp_path / "gvs.npz")])
+        gs._main(["build", *common, "--no-gvs", "--out", str(tmp_path / "zson.npz")])
+        assert "1 houses (1 built now, 0 from shards)" in capsys.readouterr().out
+        gvs = gs.load_goal_store(str(tmp_path / "gvs.npz"), clip_id=tiny_clip[1].model_id)
+        zson = gs.load_goal_store(str(tmp_path / "zson.npz"))
+        assert gvs.house_seeds.tolist() == zson.house_seeds.tolist() == house_seeds("train", 1)
+        assert gvs.embeddings.shape == (1, 2, 3, 32) and zson.embeddings.shape == (1, 2, 4, 32)
+        assert set(np.round(np.degrees(gvs.pitch.ravel()))) <= {0.0, 30.0}
+        assert np.all(np.diff(gvs.entropy, axis=-1) >= 0)  # lowest entropy first
+        np.testing.assert_array_equal(gvs.goal_xy, zson.goal_xy)
+        gs._main(["report", "--clip", "tiny-test", "--pretrained", "", str(tmp_path / "gvs.npz"),
+                  str(tmp_path / "zson.npz")])
+        table = capsys.readouterr().out.splitlines()
+    finally:
+        CLIP_LOADERS.pop("tiny-test")
+    assert "GVS (6 views)" in table[0] and "no GVS (8 views)" in table[0]
+    rows = {line.split()[0]: [float(x.rstrip("%")) for x in line.split()[1:]] for line in table[1:]}
+    assert list(rows) == [*gs.GOAL_CATEGORIES, "wall", "room"]
+    np.testing.assert_allclose(np.sum(list(rows.values()), axis=0), 100.0, atol=0.5)
