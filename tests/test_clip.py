@@ -1,13 +1,14 @@
 """psljax.clip against open_clip torch: converted towers give the same embeddings.
 
 Random-weight models only (no hub): tiny custom configs covering the config options, and the real
-RN50 and ViT-B/32 architectures. BatchNorm statistics and layer scales are randomised in torch
-first, so that folding and every branch are exercised (open_clip's init zeroes bn3, which would
-hide the bottleneck's main path).
+RN50 and ViT-B/32 architectures. BatchNorm affines and layer scales are randomised in torch and
+BatchNorm statistics measured on images first, so that folding and every branch are exercised
+(open_clip's init zeroes bn3, which would hide the bottleneck's main path).
 """
 import dataclasses
 import json
 
+from flax.errors import ScopeParamShapeError
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -248,6 +249,11 @@ def test_bad_inputs_raise_clear_errors():
         encode_text(bundle, p["text"], jnp.zeros((1, 8)))
     with pytest.raises(TypeError, match="image tower"):
         encode_image(bundle.text_module, p["text"], jnp.zeros((1, 64, 64, 3)))
+    with pytest.raises(TypeError, match=r"bundle.params\['image'\]"):
+        encode_image(bundle, p, jnp.zeros((1, 64, 64, 3)))
+    _, vit = _tiny(TINY_VIT)  # embed_dim 48 vs 32: Flax names the parameter and both shapes
+    with pytest.raises(ScopeParamShapeError, match=r"text_projection.*\(64, 32\).*\(64, 48\)"):
+        encode_text(bundle, vit.params["text"], jnp.zeros((1, 16), jnp.int32))
     torch.manual_seed(0)
     vit_sd = open_clip.CLIP(**TINY_VIT).state_dict()
     with pytest.raises(KeyError, match="visual.conv1.weight|visual.bn1"):
@@ -263,11 +269,21 @@ def test_bad_inputs_raise_clear_errors():
         load_clip("RN50", pretrained="/nonexistent/weights.bin")
 
 
-def test_offline_pretrained_tag_says_how_to_supply_weights(monkeypatch, tmp_path):
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setenv("HF_HOME", str(tmp_path))  # an empty hub cache
+def test_offline_pretrained_tag_says_how_to_supply_weights():
+    """conftest sets HF_HUB_OFFLINE=1; these machines hold no hub weights."""
     with pytest.raises(RuntimeError, match="RN50/openai.*pretrained='/path/to/open_clip_pytorch_model.bin'.*HF_HOME"):
         load_clip("RN50", pretrained="openai")
+
+
+def test_openai_tags_switch_on_quick_gelu():
+    from psljax.clip.load import _resolve_weights
+
+    for name in ("RN50", "ViT-B-32"):
+        config = open_clip.get_model_config(name)
+        assert not config.get("quick_gelu", False)
+        assert _resolve_weights(name, config, "openai", 0) == (True, f"{name}/openai")
+        assert _resolve_weights(name, config, None, 4) == (False, f"{name}/random-seed4")
+    assert _resolve_weights("ViT-B-32", open_clip.get_model_config("ViT-B-32"), "laion2b_s34b_b79k", 0)[0] is False
 
 
 def test_registered_loader_serves_its_name():

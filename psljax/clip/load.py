@@ -98,6 +98,24 @@ def bundle_from_torch(model, config, model_id: str, *, tokenizer_name: str = "",
     return CLIPBundle(image, text, params, model_id, tokenizer_name)
 
 
+def _resolve_weights(name: str, config: dict, pretrained: Union[str, None], seed: int) -> tuple[bool, str]:
+    """(quick_gelu, model_id) for open_clip model `name` with weights `pretrained`; raises
+    FileNotFoundError saying how to supply weights when `pretrained` is neither a tag nor a file."""
+    import open_clip
+
+    quick_gelu = bool(config.get("quick_gelu", False))
+    if pretrained is None:
+        return quick_gelu, f"{name}/random-seed{seed}"
+    tag = open_clip.get_pretrained_cfg(name, pretrained)
+    if tag:  # OpenAI's weights were trained with QuickGELU: the tag says so, the plain config does not
+        return quick_gelu or bool(tag.get("quick_gelu", False)), f"{name}/{pretrained}"
+    if os.path.isfile(pretrained):
+        return quick_gelu, f"{name}/file-{_sha256(pretrained)[:12]}"
+    raise FileNotFoundError(
+        f"load_clip({name!r}, pretrained={pretrained!r}): neither an open_clip tag for {name} "
+        f"({open_clip.list_pretrained_tags_by_model(name)}) nor a file; " + _weights_hint(name))
+
+
 def load_clip(name: str, pretrained: Union[str, None] = None, *, seed: int = 0, dtype=jnp.float32) -> CLIPBundle:
     """Load open_clip model `name` (e.g. 'RN50', 'ViT-B-32') as Flax towers.
 
@@ -116,19 +134,9 @@ def load_clip(name: str, pretrained: Union[str, None] = None, *, seed: int = 0, 
         raise ValueError(f"load_clip: unknown CLIP model {name!r}: not an open_clip config "
                          f"(e.g. {open_clip.list_models()[:6]}...) nor registered ({sorted(CLIP_LOADERS)})")
     clip_config(config)
-    quick_gelu = bool(config.get("quick_gelu", False))
+    quick_gelu, model_id = _resolve_weights(name, config, pretrained, seed)
     if pretrained is None:
         torch.manual_seed(seed)
-        model_id = f"{name}/random-seed{seed}"
-    elif open_clip.get_pretrained_cfg(name, pretrained):
-        quick_gelu = quick_gelu or bool(open_clip.get_pretrained_cfg(name, pretrained).get("quick_gelu", False))
-        model_id = f"{name}/{pretrained}"
-    elif os.path.isfile(pretrained):
-        model_id = f"{name}/file-{_sha256(pretrained)[:12]}"
-    else:
-        raise FileNotFoundError(
-            f"load_clip({name!r}, pretrained={pretrained!r}): neither an open_clip tag for {name} "
-            f"({open_clip.list_pretrained_tags_by_model(name)}) nor a file; " + _weights_hint(name))
     try:
         model = open_clip.create_model(name, pretrained=pretrained, force_quick_gelu=quick_gelu)
     except RuntimeError as err:
@@ -160,6 +168,12 @@ def preprocess(images: jax.Array, size: int, mean: Sequence[float], std: Sequenc
     return (x - jnp.asarray(mean, jnp.float32)) / jnp.asarray(std, jnp.float32)
 
 
+def _tower_params(params, tower: str, where: str):
+    if isinstance(params, dict) and "image" in params and "text" in params:
+        raise TypeError(f"{where}: pass the {tower} tower's params (bundle.params[{tower!r}]), not the whole bundle.params")
+    return params
+
+
 def _image_module(clip) -> nn.Module:
     module = clip.image_module if isinstance(clip, CLIPBundle) else clip
     if not isinstance(module, (ModifiedResNet, VisionTransformer)):
@@ -175,7 +189,7 @@ def encode_image(clip: Union[CLIPBundle, nn.Module], params, images: jax.Array) 
     """
     module = _image_module(clip)
     x = preprocess(images, module.image_size, module.mean, module.std, module.interpolation)
-    return module.apply({"params": params}, x).astype(jnp.float32)
+    return module.apply({"params": _tower_params(params, "image", "encode_image")}, x).astype(jnp.float32)
 
 
 def encode_text(clip: Union[CLIPBundle, TextTransformer], params, tokens: jax.Array) -> jax.Array:
@@ -188,7 +202,7 @@ def encode_text(clip: Union[CLIPBundle, TextTransformer], params, tokens: jax.Ar
         raise ValueError(f"encode_text: tokens must be (B, L) integers, got {tokens.dtype} {tokens.shape}")
     if tokens.shape[1] > module.context_length:
         raise ValueError(f"encode_text: {tokens.shape[1]} tokens exceed the context length {module.context_length}")
-    return module.apply({"params": params}, tokens).astype(jnp.float32)
+    return module.apply({"params": _tower_params(params, "text", "encode_text")}, tokens).astype(jnp.float32)
 
 
 @functools.lru_cache(maxsize=8)
