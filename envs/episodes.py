@@ -48,8 +48,9 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.ndimage
 import scipy.sparse.csgraph
+import tqdm
 
-from envs import geodesic
+from envs import geodesic, render
 from envs.config import GOAL_VIEW_HFOV_DEG, GRID_CELL, AgentConfig, TaskConfig
 from envs.geodesic import Grid
 from envs.scene import GOAL_CATEGORIES, Scene, SceneObject, stack_scenes
@@ -77,14 +78,22 @@ FRAME_NOTE = ("z-up world frame: positions [x, y, z] in metres, z above the floo
 def main_component(grid: Grid, graph=None) -> np.ndarray:
     """Free cells of the largest 8-connected floor component: (H, W) bool. Starts and goals are
     drawn from it so every pair is reachable."""
-    graph = geodesic.grid_graph(np.asarray(grid.free), grid.cell) if graph is None else graph
-    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    labels = labels.reshape(grid.shape)
     free = np.asarray(grid.free)
     if not free.any():
         raise ValueError("main_component: the grid has no free cell")
+    graph = geodesic.grid_graph(free, grid.cell) if graph is None else graph
+    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    labels = labels.reshape(grid.shape)
     counts = np.bincount(labels[free])
     return free & (labels == np.argmax(counts))
+
+
+def goal_candidates(floor: np.ndarray, cell: float, min_clearance: float = 0.3) -> np.ndarray:
+    """Cells (K, 2) of `floor` with more than `min_clearance` m of floor around them, so goal
+    views do not stare into a wall at point-blank range (all floor cells if none qualify)."""
+    clearance = scipy.ndimage.distance_transform_edt(floor) * cell
+    cand = np.argwhere(floor & (clearance > min_clearance))
+    return cand if len(cand) else np.argwhere(floor)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,9 +113,8 @@ def goal_pool(scene: Scene, grid: Grid, num_goals: int, rng: np.random.Generator
               min_clearance: float = 0.3) -> HouseGoals:
     """Pick `num_goals` goal points spread over the house and compute their distance fields.
 
-    Candidates: main-component cells with at least `min_clearance` m of free floor around them
-    (so goal views do not stare into a wall at point-blank range; all main-component cells when
-    fewer than num_goals qualify). Farthest-point sampling by geodesic distance: a random first
+    Candidates: `goal_candidates` of the main floor component (all its cells when fewer than
+    num_goals qualify). Farthest-point sampling by geodesic distance: a random first
     goal, then each next goal maximises its geodesic distance to the goals already chosen.
     """
     if num_goals < 1:
@@ -116,8 +124,7 @@ def goal_pool(scene: Scene, grid: Grid, num_goals: int, rng: np.random.Generator
     nav = np.argwhere(floor)
     if len(nav) < num_goals:
         raise ValueError(f"scene {scene.seed}: {len(nav)} navigable cells, fewer than num_goals={num_goals}")
-    clearance = scipy.ndimage.distance_transform_edt(floor) * grid.cell
-    cand = nav[clearance[floor] > min_clearance]
+    cand = goal_candidates(floor, grid.cell, min_clearance)
     cand = cand if len(cand) >= num_goals else nav
     chosen = [cand[rng.integers(len(cand))]]
     fields = [geodesic.distance_field(grid, chosen[0], goals_are_cells=True, graph=graph)]
@@ -281,8 +288,6 @@ def visible_fraction(scene: Scene, eyes: np.ndarray, obj: SceneObject, batch: in
     (renderer `envs.render.render_depth_batch`, so occlusion is the renderer's exact 3-D first
     hit). Cameras are cast `batch` at a time (the last batch padded) and the scene is packed to
     a multiple of 64 primitives, so houses share a few compiled programs."""
-    from envs import render
-
     eyes = np.asarray(eyes, np.float32).reshape(-1, 3)
     if len(eyes) == 0:
         return np.zeros(0, np.float32)
@@ -452,9 +457,7 @@ def _object_goal(obj: SceneObject, points: np.ndarray) -> dict:
 
 
 def _imagenav_house(house: _House, n: int, rng: np.random.Generator, task: TaskConfig, agent: AgentConfig):
-    clearance = scipy.ndimage.distance_transform_edt(house.floor) * house.grid.cell
-    goals = house.cells[clearance[house.floor] > 0.3]
-    goals = goals if len(goals) else house.cells
+    goals = goal_candidates(house.floor, house.grid.cell)
     out = []
     for _ in range(20 * n):
         if len(out) == n:
@@ -569,8 +572,6 @@ def generate_dataset(task_name: str, scenes: list[Scene], num_episodes: int, see
         raise ValueError(f"task = {task_name!r}: expected one of {TASKS}")
     if not scenes:
         raise ValueError("generate_dataset: no scenes")
-    import tqdm
-
     episodes, shared = [], {}
     for h, scene in enumerate(tqdm.tqdm(scenes, desc=f"{task_name} houses", disable=not progress)):
         share = num_episodes // len(scenes) + (h < num_episodes % len(scenes))
