@@ -441,6 +441,19 @@ def _start(house: _House, field: np.ndarray, rng: np.random.Generator, task: Tas
     return geodesic.cell_to_world(house.grid, house.cells[i]), float(rng.uniform(-math.pi, math.pi)), float(d[i])
 
 
+def _round_robin(house: _House, fields: list[np.ndarray], n: int, rng: np.random.Generator, task: TaskConfig):
+    """Up to n (goal index, start) pairs cycling over the goals' fields (balanced goals), at most
+    20 * n tries; a goal with no start in range is skipped that turn."""
+    out = []
+    for i in range(20 * n if fields else 0):
+        if len(out) == n:
+            break
+        start = _start(house, fields[i % len(fields)], rng, task)
+        if start is not None:
+            out.append((i % len(fields), start))
+    return out
+
+
 def _xyz(xy, z: float = 0.0) -> list[float]:
     return [round(float(xy[0]), 4), round(float(xy[1]), 4), round(float(z), 4)]
 
@@ -482,29 +495,23 @@ def _objectnav_house(house: _House, n: int, rng: np.random.Generator, task: Task
         goals = []
         for obj in scene.objects:
             if obj.category == cat:
-                pts = view_points(scene, house.grid, house.floor, obj)
+                pts = view_points(scene, house.grid, house.floor, obj, agent.camera_height)
                 if len(pts):
                     goals.append((obj, pts))
         if goals:
             key = f"{scene.seed}_{cat}"
             by_cat[key] = [_object_goal(o, p) for o, p in goals]
             fields[cat] = geodesic.distance_field(house.grid, np.concatenate([p for _, p in goals]), graph=house.graph)
-    out = []
     cats = sorted(fields)
-    for i in range(20 * n if cats else 0):
-        if len(out) == n:
-            break
-        cat = cats[i % len(cats)]
-        start = _start(house, fields[cat], rng, task)
-        if start is not None:
-            out.append(_episode(house, start, object_category=cat))
+    out = [_episode(house, start, object_category=cats[k])
+           for k, start in _round_robin(house, [fields[c] for c in cats], n, rng, task)]
     return out, by_cat
 
 
 def goal_camera(house: _House, obj: SceneObject, rng: np.random.Generator, tries: int = 32) -> dict | None:
     """A goal-image camera unlike the agent's, framing `obj`: hfov, height and distance drawn
-    from GOAL_CAMERA (independently of each other), placed on a main-floor cell around the object, yaw and pitch aimed at the
-    centre of the object's bbox. Kept when the object fills at least MIN_GOAL_IMAGE_FRACTION of
+    independently from GOAL_CAMERA, placed on a main-floor cell around the object, yaw and pitch
+    aimed at the centre of the object's bbox. Kept when the object fills at least MIN_GOAL_IMAGE_FRACTION of
     the visibility view from there (that view is narrower than any goal camera's, same axis).
     `tries` candidates are checked in one batch; the first that passes wins; None if none does."""
     centre = np.mean(np.array(obj.bbox, np.float64), axis=0)
@@ -537,21 +544,17 @@ def _instancenav_house(house: _House, n: int, rng: np.random.Generator, task: Ta
         text = describe(scene, obj)
         if sum(fits(scene, text["facts"], o) for o in scene.objects) != 1:
             continue
-        pts = view_points(scene, house.grid, house.floor, obj)
+        pts = view_points(scene, house.grid, house.floor, obj, agent.camera_height)
         camera = goal_camera(house, obj, rng) if len(pts) else None
         if camera is not None:
             field = geodesic.distance_field(house.grid, pts, graph=house.graph)
             targets.append((obj, pts, camera, text, field))
     out = []
-    for i in range(20 * n if targets else 0):
-        if len(out) == n:
-            break
-        obj, pts, camera, text, field = targets[i % len(targets)]
-        start = _start(house, field, rng, task)
-        if start is not None:
-            out.append(_episode(
-                house, start, goal_object_id=obj.object_id, object_category=obj.category, goal_camera=camera,
-                attribute_data={k: text[k] for k in ("intrinsic_attributes", "extrinsic_attributes")}))
+    for k, start in _round_robin(house, [t[4] for t in targets], n, rng, task):
+        obj, _, camera, text, _ = targets[k]
+        out.append(_episode(
+            house, start, goal_object_id=obj.object_id, object_category=obj.category, goal_camera=camera,
+            attribute_data={key: text[key] for key in ("intrinsic_attributes", "extrinsic_attributes")}))
     return out, {f"{scene.seed}_{obj.object_id}": [_object_goal(obj, pts)] for obj, pts, *_ in targets}
 
 
