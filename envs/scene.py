@@ -55,6 +55,7 @@ ROOM_TYPES = ("bedroom", "living room", "kitchen", "bathroom", "office", "dining
 GOAL_CATEGORIES = ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")
 
 STRUCTURE = -1  # object_id of walls and other non-object primitives
+CEILING_HEIGHT = 2.6  # m
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +118,7 @@ class Scene:
     rooms: tuple[Room, ...]
     structure: tuple[Primitive, ...]
     objects: tuple[SceneObject, ...]
-    ceiling_height: float = 2.6
+    ceiling_height: float = CEILING_HEIGHT
 
     @property
     def primitives(self) -> tuple[Primitive, ...]:
@@ -450,6 +451,11 @@ def _side(rect, k: int) -> tuple[float, float, float, bool]:
     return ((y0, x0, x1, True), (x1, y0, y1, False), (y1, x0, x1, True), (x0, y0, y1, False))[k]
 
 
+def _side_on(rect, horizontal: bool, line: float) -> int:
+    """The side of rect that lies on the given line."""
+    return next(k for k in range(4) if _side(rect, k)[3] == horizontal and abs(_side(rect, k)[0] - line) < 1e-6)
+
+
 def _to_world(line: float, along: float, depth: float, k: int) -> tuple[float, float]:
     """Point `depth` metres into the room from side k's line at coordinate `along`."""
     nx, ny = _INWARD[k]
@@ -500,9 +506,9 @@ def _layout(rng, n: int) -> tuple[list, int | None]:
 
 def _layout_ok(rects, hallway: int | None) -> bool:
     for i, (x0, y0, x1, y1) in enumerate(rects):
-        lo, hi = sorted((x1 - x0, y1 - y0))
         if i == hallway:
             continue
+        lo, hi = sorted((x1 - x0, y1 - y0))
         if lo < MIN_ROOM_SIDE - 1e-6 or hi > MAX_ROOM_SIDE + 1e-6 or hi / lo > 2.0:
             return False
     return True
@@ -543,10 +549,9 @@ def _room_types(rng, rects, hallway: int | None) -> list[str]:
     area = {i: (rects[i][2] - rects[i][0]) * (rects[i][3] - rects[i][1]) for i in main}
     by_area = sorted(main, key=lambda i: area[i])
     types: dict[int, str] = {}
-    for t in ("bathroom", "bathroom"):
-        if t in kinds:
-            kinds.remove(t)
-            types[next(i for i in by_area if i not in types)] = t
+    while "bathroom" in kinds:
+        kinds.remove("bathroom")
+        types[next(i for i in by_area if i not in types)] = "bathroom"
     if "living room" in kinds:
         kinds.remove("living room")
         types[next(i for i in reversed(by_area) if i not in types)] = "living room"
@@ -660,8 +665,7 @@ def _walls(rooms, edges, doors, windows, height: float) -> list[Primitive]:
                 prims.append(_wall_box(k, line, s, e, 0.0, sill, True, room))
                 prims.append(_wall_box(k, line, s, e, WINDOW_TOP, height, True, room))
     for i, j, horizontal, line, c, w in doors:
-        k = next(k for k in range(4) if _side(rooms[i].rect, k)[3] == horizontal
-                 and abs(_side(rooms[i].rect, k)[0] - line) < 1e-6)
+        k = _side_on(rooms[i].rect, horizontal, line)
         prims.append(_wall_box(k, line, c - w / 2, c + w / 2, DOOR_HEIGHT, height, True, rooms[i]))
     return prims
 
@@ -714,7 +718,6 @@ class _RoomPlan:
     """Mutable bookkeeping while one room is furnished (generator internals only)."""
 
     room: Room
-    doors: list            # (side, centre, width)
     keepout: list          # yawed rects (cx, cy, hx, hy, yaw) nothing may cover
     window_zone: list      # rects tall furniture may not cover
     footprints: list       # placed floor footprints
@@ -744,9 +747,10 @@ def _design(rng, name: str, attrs, **kw) -> furniture.Design:
     return builder(rng, furniture.SIZE_SCALE[size], COLORS[color], material, **kw)
 
 
-def _member(rng, name: str, used: dict, x=0.0, y=0.0, yaw=0.0, z=0.0, attrs=None) -> _Member:
-    attrs = attrs or _draw_attributes(rng, furniture.CATEGORY_OF[name], used)
-    return _Member(name, _design(rng, name, attrs), attrs, x, y, yaw, z)
+def _member(rng, name: str, used: dict) -> _Member:
+    """A freshly drawn instance of builder `name` at the group origin."""
+    attrs = _draw_attributes(rng, furniture.CATEGORY_OF[name], used)
+    return _Member(name, _design(rng, name, attrs), attrs, 0.0, 0.0, 0.0, 0.0)
 
 
 def _seating(rng, table: _Member, used: dict, ends: bool) -> list[_Member]:
@@ -833,12 +837,8 @@ def _side_zone(room: Room, k: int, a: float, b: float, depth: float) -> tuple:
 
 def _room_plan(room: Room, doors, windows) -> _RoomPlan:
     x0, y0, x1, y1 = room.rect
-    mine = []
-    for i, j, horizontal, line, c, w in doors:
-        if room.room_id in (i, j):
-            k = next(k for k in range(4) if _side(room.rect, k)[3] == horizontal
-                     and abs(_side(room.rect, k)[0] - line) < 1e-6)
-            mine.append((k, c, w))
+    mine = [(_side_on(room.rect, horizontal, line), c, w)
+            for i, j, horizontal, line, c, w in doors if room.room_id in (i, j)]
     keepout = [_side_zone(room, k, c - w / 2 - 0.1, c + w / 2 + 0.1, WALL_T / 2 + DOOR_ZONE) for k, c, w in mine]
     window_zone = [_side_zone(room, k, s - 0.05, e + 0.05, WALL_T / 2 + 0.45)
                    for r, k, s, e, _ in windows if r == room.room_id]
@@ -858,7 +858,7 @@ def _room_plan(room: Room, doors, windows) -> _RoomPlan:
         occupied |= band[k] & ~opening
     points = [_to_world(_side(room.rect, k)[0], c, half + 0.3, k) for k, c, w in mine]
     probes = [(min(int((py - y0) / cell), len(gy) - 1), min(int((px - x0) / cell), len(gx) - 1)) for px, py in points]
-    return _RoomPlan(room, mine, keepout, window_zone, [], grid_x, grid_y, occupied, probes, {}, [])
+    return _RoomPlan(room, keepout, window_zone, [], grid_x, grid_y, occupied, probes, {}, [])
 
 
 def _raster(plan: _RoomPlan, r) -> np.ndarray:
@@ -894,12 +894,12 @@ def _candidates(rng, plan: _RoomPlan, placement: str, ref: str | None, ext, jitt
     if anchor is None and placement in ("facing", "front", "beside"):
         placement = "wall"
     x0, y0, x1, y1 = plan.room.rect
-    for n in range(tries):
-        if placement == "front":
-            gap = 0.35 + 0.1 * (n % 3)
+    if placement == "front":
+        for gap in (0.35, 0.45, 0.55):
             d = anchor.ext[1] + gap - lo_x
             yield None, 0.0, anchor.x + d * np.cos(anchor.yaw), anchor.y + d * np.sin(anchor.yaw), anchor.yaw
-            continue
+        return
+    for n in range(tries):
         if placement == "free":
             r = max(abs(lo_x), hi_x, half_along)
             if x1 - x0 <= 2 * r + WALL_T or y1 - y0 <= 2 * r + WALL_T:
@@ -1014,8 +1014,10 @@ def generate_house(seed: int, *, split: str | None = None, num_rooms: int | None
     split: if given, must be the split whose SPLIT_SEEDS range holds the seed. num_rooms: 2..8
     (default drawn from 3..6). options: furniture_density in [0, 1] (default 0.5; chance of each
     optional furniture slot), max_primitives (raise ValueError if the house has more).
-    Typical sizes at the default density (seeds 0-199): 2 rooms ~40-60 primitives, 4-5 rooms
-    ~110-170, 8 rooms ~250; about 6 objects (windows included) per room.
+    Primitives at the default density (median, 10th-90th percentile over seeds 0-39): 2 rooms 58
+    (45-71), 3 rooms 90 (74-109), 4 rooms 123 (97-143), 5 rooms 143 (112-162), 6 rooms 184
+    (158-211), 8 rooms 244 (221-267); default room count 134 (89-184, max 217 over seeds 0-99).
+    About 5 objects per room, windows included. furniture_density=0 keeps only required pieces.
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"generate_house: seed = {seed!r} must be an integer")
@@ -1045,8 +1047,7 @@ def generate_house(seed: int, *, split: str | None = None, num_rooms: int | None
                           _WALL_COLORS[rng.integers(len(_WALL_COLORS))],
                           str(rng.choice(_WALL_MATERIALS.get(kind, ("plastic",))))))
     windows = _windows(rng, rects, types, edges)
-    ceiling = 2.6
-    structure = _walls(rooms, edges, doors, windows, ceiling)
+    structure = _walls(rooms, edges, doors, windows, CEILING_HEIGHT)
 
     used: dict = {}
     plans = [_room_plan(room, doors, windows) for room in rooms]
@@ -1066,7 +1067,7 @@ def generate_house(seed: int, *, split: str | None = None, num_rooms: int | None
             objects.append(_scene_object(len(objects), plan.room.room_id, furniture.CATEGORY_OF[m.name], m.attrs,
                                          m.design, x, y, m.z, yaw))
     scene = Scene(seed=seed, split=home, rooms=tuple(rooms), structure=tuple(structure), objects=tuple(objects),
-                  ceiling_height=ceiling)
+                  ceiling_height=CEILING_HEIGHT)
     cap = opts["max_primitives"]
     if cap is not None and len(scene.primitives) > cap:
         raise ValueError(f"generate_house: seed {seed} has {len(scene.primitives)} primitives, "
