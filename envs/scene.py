@@ -961,7 +961,8 @@ def _scene_object(oid: int, room_id: int, category: str, attrs, design: furnitur
     yaw = round(float(np.arctan2(np.sin(yaw), np.cos(yaw))), 6)
     c, s = np.cos(yaw), np.sin(yaw)
     prims = tuple(
-        Primitive(p.kind, (_r4(x + c * p.pos[0] - s * p.pos[1]), _r4(y + s * p.pos[0] + c * p.pos[1]), _r4(z + p.pos[2])),
+        Primitive(p.kind, (_r4(x + c * p.pos[0] - s * p.pos[1]), _r4(y + s * p.pos[0] + c * p.pos[1]),
+                           _r4(z + p.pos[2])),
                   yaw + p.yaw if p.kind == "box" else 0.0, tuple(_r4(v) for v in p.size),
                   tuple(_r4(v) for v in p.color), p.material, oid)
         for p in design.parts)

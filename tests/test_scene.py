@@ -40,7 +40,8 @@ def aabb(p):
     x, y, z = p.pos
     if p.kind == "box":
         c, s = np.cos(p.yaw), np.sin(p.yaw)
-        corners = [(x + c * a - s * b, y + s * a + c * b) for a in (-p.size[0], p.size[0]) for b in (-p.size[1], p.size[1])]
+        hx, hy = p.size[0], p.size[1]
+        corners = [(x + c * a - s * b, y + s * a + c * b) for a in (-hx, hx) for b in (-hy, hy)]
         xs, ys = zip(*corners)
         return (min(xs), min(ys), z - p.size[2]), (max(xs), max(ys), z + p.size[2])
     r = p.size[0]
@@ -240,6 +241,47 @@ def test_doorway_zones_are_clear(houses):
             assert nearest >= 0.5, (key, i, j, nearest)
 
 
+def structure_at(scene, x, y, z0, z1):
+    """Structure primitives covering the point (x, y) somewhere between heights z0 and z1."""
+    return [p for p in scene.structure if covers(p, x, y) and aabb(p)[0][2] < z1 and aabb(p)[1][2] > z0]
+
+
+def test_windows_are_glass_in_exterior_wall_openings(houses):
+    n = 0
+    for key, s in houses.items():
+        x0, y0, x1, y1 = s.bounds
+        for w in (o for o in s.objects if o.category == "window"):
+            n += 1
+            (pane,) = w.primitives
+            x, y, _ = pane.pos
+            lo, hi = aabb(pane)[0][2], aabb(pane)[1][2]
+            assert pane.material == "glass" and pane.color[2] > pane.color[0]         # light blue
+            assert min(abs(x - x0), abs(x - x1), abs(y - y0), abs(y - y1)) < 1e-6, key  # on the outline
+            assert not structure_at(s, x, y, lo + 0.01, hi - 0.01), key                 # an opening ...
+            assert structure_at(s, x, y, 0.0, lo) and structure_at(s, x, y, hi, s.ceiling_height), key
+            assert w.position[2] == pytest.approx(lo)                                   # ... from sill to head
+    assert n >= len(houses)
+
+
+def test_doorways_have_lintels(houses):
+    for key, s in houses.items():
+        for *_, (x, y), _ in doorways(s):
+            assert not structure_at(s, x, y, 0.0, 2.0), key
+            assert structure_at(s, x, y, 2.2, s.ceiling_height), key
+
+
+def test_size_attribute_scales_instances():
+    width = collections.defaultdict(list)
+    for seed in range(12):
+        for o in S.generate_house(seed).objects:
+            axis_aligned = abs(np.sin(2 * o.yaw)) < 1e-5      # bbox = footprint
+            if o.category in ("chair", "toilet", "plant") and axis_aligned:
+                width[(o.category, o.size)].append(min(np.subtract(o.bbox[1], o.bbox[0])[:2]))
+    for cat in ("chair", "toilet"):
+        assert max(width[(cat, "small")]) < min(width[(cat, "medium")]) < min(width[(cat, "large")]) + 1e-9
+    assert np.mean(width[("plant", "small")]) < np.mean(width[("plant", "large")])
+
+
 def test_no_footprint_overlaps(houses):
     for key, s in houses.items():
         floor = [o for o in s.objects if o.position[2] == 0.0]
@@ -263,8 +305,9 @@ def test_raised_objects_stand_on_another_object(houses):
         for o in s.objects:
             if o.position[2] == 0.0 or o.category == "window":
                 continue
-            under = [u for u in s.objects if u is not o and abs(u.bbox[1][2] - o.position[2]) < 1e-3
-                     and u.bbox[0][0] <= o.position[0] <= u.bbox[1][0] and u.bbox[0][1] <= o.position[1] <= u.bbox[1][1]]
+            x, y, z = o.position
+            under = [u for u in s.objects if u is not o and abs(u.bbox[1][2] - z) < 1e-3
+                     and u.bbox[0][0] <= x <= u.bbox[1][0] and u.bbox[0][1] <= y <= u.bbox[1][1]]
             assert under, (key, o.category)
             assert o.bbox[0][2] == pytest.approx(o.position[2], abs=1e-3)
 
@@ -292,7 +335,9 @@ def test_goal_categories_look_like_themselves(houses):
     for s in houses.values():
         for o in s.objects:
             seen[o.category].append(o)
-    kinds = lambda o: collections.Counter(p.kind for p in o.primitives)  # noqa: E731
+
+    def kinds(o):
+        return collections.Counter(p.kind for p in o.primitives)
     for chair in seen["chair"]:
         assert len(chair.primitives) == 6                     # seat, four legs, backrest
         legs = [p for p in chair.primitives if aabb(p)[0][2] == pytest.approx(0.0, abs=1e-4)]
