@@ -275,11 +275,14 @@ def test_size_attribute_scales_instances():
     for seed in range(12):
         for o in S.generate_house(seed).objects:
             axis_aligned = abs(np.sin(2 * o.yaw)) < 1e-5      # bbox = footprint
-            if o.category in ("chair", "toilet", "plant") and axis_aligned:
+            if o.category in ("chair", "toilet") and axis_aligned:
                 width[(o.category, o.size)].append(min(np.subtract(o.bbox[1], o.bbox[0])[:2]))
-    for cat in ("chair", "toilet"):
-        assert max(width[(cat, "small")]) < min(width[(cat, "medium")]) < min(width[(cat, "large")]) + 1e-9
-    assert np.mean(width[("plant", "small")]) < np.mean(width[("plant", "large")])
+            if o.category == "plant":
+                width[(o.category, o.size)].append(max(p.size[0] for p in o.primitives if p.kind == "cylinder"))
+    for cat in ("chair", "toilet", "plant"):
+        small, medium, large = (width[(cat, size)] for size in ("small", "medium", "large"))
+        assert small and medium and large, cat
+        assert max(small) < min(medium) and max(medium) < min(large), cat
 
 
 def test_no_footprint_overlaps(houses):
