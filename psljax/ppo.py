@@ -129,6 +129,7 @@ class Actors:
     carry: Any               # recurrent state before the current obs
     prev_action: jax.Array   # (N,) int32
     first: jax.Array         # (N,) bool: the current obs starts an episode
+    ep_return: jax.Array     # (N,) float32 return of the current episode so far
 
 
 @flax.struct.dataclass
@@ -279,7 +280,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     def init(key, frozen) -> Runner:
         k_env, k_par, k_run = jax.random.split(key, 3)
         actors = Actors(jax.vmap(env.reset)(jax.random.split(k_env, n)), agent.initial_carry(n),
-                        jnp.zeros((n,), jnp.int32), jnp.ones((n,), bool))
+                        jnp.zeros((n,), jnp.int32), jnp.ones((n,), bool), jnp.zeros((n,), jnp.float32))
         obs = observe(frozen, actors.env_state.obs, actors.prev_action, actors.first)
         inputs = agent_inputs(jax.tree.map(lambda a: a[None], obs),
                               jax.random.key_data(jax.random.split(k_par, n))[None])
@@ -296,11 +297,13 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
             s = jax.vmap(env.step)(a.env_state, action)
             done = s.done > 0
             trunc = jnp.logical_and(done, s.info["truncation"] > 0)
-            stats = {"episode/count": done.astype(jnp.float32)}
+            ep_return = a.ep_return + s.reward
+            stats = {"episode/count": done.astype(jnp.float32), "episode/return": jnp.where(done, ep_return, 0.0)}
             stats.update({f"episode/{m}": jnp.where(done, s.metrics[m], 0.0) for m in final_metrics})
             stats.update({f"step/{m}": s.metrics[m] / steps_per_update for m in step_metrics})
             tr = Transition(obs, aug_key, action, logp, value, s.reward.astype(jnp.float32), done, trunc)
-            return Actors(s, carry, action, done), (tr, jax.tree.map(jnp.sum, stats))
+            nxt = Actors(s, carry, action, done, jnp.where(done, 0.0, ep_return))
+            return nxt, (tr, jax.tree.map(jnp.sum, stats))
 
         last, (traj, stats) = jax.lax.scan(step, actors, jax.random.split(key, p.rollout_len))
         return last, traj, jax.tree.map(jnp.sum, stats)

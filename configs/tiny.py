@@ -1,0 +1,16 @@
+"""The smallest recipe that runs end to end (tests, smoke runs): one 2-room house, 16 px frames,
+a miniature encoder and CLIP, a 1-layer GRU, 8 envs, near goals and short episodes."""
+from configs.default import get_config as default_config
+
+
+def get_config():
+    c = default_config()
+    c.name = "tiny"
+    c.total_steps = 1024
+    c.agent.update(encoder_width=8, encoder_groups=4, encoder_size=16, spm_hidden=(32,), spm_out=32,
+                   core="gru", core_hidden=64, core_layers=1)
+    c.env.update(houses="train:1", num_rooms=2, num_goals=8, image_size=16, max_steps=32, max_geodesic=2.5)
+    c.store.update(image_size=32)
+    c.ppo.update(num_envs=8, rollout_len=16, updates_per_chunk=2)
+    c.log.update(checkpoint_every=512, keep_checkpoints=3, tensorboard=False)
+    return c

@@ -1,0 +1,88 @@
+"""Training throughput: `python -m psljax.bench_train --config configs/default.py --num-envs N`.
+
+Prints, for one config and env count, the compile time, the end-to-end training frames/s (env steps
+consumed per second by `update_chunk`: rendering, physics, CLIP, the learnable encoder and the PPO
+update) and the same run's env-only frames/s (a jitted scan of the vmapped NavEnv step with random
+actions, rollout_len steps), each the best of --repeats timed calls after a warm-up call.
+Extra `--config.<key>=<value>` overrides apply as in train.py.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+
+def _best(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def main(argv=None) -> dict:
+    import jax
+
+    import train
+    from psljax import experiment, ppo
+
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--config", default=train.DEFAULT_CONFIG)
+    p.add_argument("--num-envs", type=int, default=0, help="overrides ppo.num_envs")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--cache-dir", default=".cache")
+    p.add_argument("--json", default="", help="also write the figures to this file")
+    args = p.parse_args([a for a in argv if not a.startswith("--config.")])
+    config = train.apply_overrides(train.load_config_file(args.config), [a for a in argv if a.startswith("--config.")])
+    if args.num_envs:
+        config.ppo.num_envs = args.num_envs
+    n, t_len = config.ppo.num_envs, config.ppo.rollout_len
+
+    ex = experiment.build(config, args.cache_dir)
+    trainer = ppo.make_train(config, ex.env, ex.clip_fn)
+    frozen = jax.device_put(experiment.frozen_params(ex, config), trainer.shardings.learner)
+    t = time.perf_counter()
+    runner = trainer.init(jax.random.key(0), frozen)
+    chunk = trainer.update_chunk.lower(runner, frozen).compile()
+    jax.block_until_ready(runner)
+    compile_s = time.perf_counter() - t
+
+    state = {"runner": runner}
+
+    def train_call():
+        state["runner"], m = chunk(state["runner"], frozen)
+        jax.block_until_ready(m)
+
+    train_call()
+    train_s = _best(train_call, args.repeats)
+
+    @jax.jit
+    def env_rollout(s, key):
+        def step(s, k):
+            s = jax.vmap(ex.env.step)(s, jax.random.randint(k, (n,), 0, ex.env.action_size))
+            return s, s.reward
+        return jax.lax.scan(step, s, jax.random.split(key, t_len))
+
+    env_state = jax.block_until_ready(jax.jit(jax.vmap(ex.env.reset))(jax.random.split(jax.random.key(1), n)))
+    env_state = jax.block_until_ready(env_rollout(env_state, jax.random.key(2))[0])
+    env_s = _best(lambda: jax.block_until_ready(env_rollout(env_state, jax.random.key(3))), args.repeats)
+
+    frames = trainer.steps_per_update * config.ppo.updates_per_chunk
+    out = {"config": args.config, "name": config.name, "device": str(jax.devices()[0].device_kind),
+           "num_devices": jax.device_count(), "num_envs": n, "image_size": config.env.image_size,
+           "agent": config.agent.kind, "encoder": config.agent.encoder, "clip": config.clip.name,
+           "compile_s": round(compile_s, 1), "train_frames_per_s": round(frames / train_s, 1),
+           "env_frames_per_s": round(n * t_len / env_s, 1)}
+    print(json.dumps(out))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Run checkpoints: orbax directories `<run>/checkpoints/<update>/` holding the whole training state
+(params, Adam state, RNG, step counters, every env's state and recurrent state, so a resumed run
+continues exactly), the config JSON beside it, and optional extra arrays (the support bank).
+
+PRNG key arrays are stored as their uint32 key data and wrapped again on restore.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+# Config sections whose change makes a checkpoint unusable (architecture, batch layout, world).
+BINDING_KEYS = ("agent", "clip", "env", "store", "ppo.num_envs", "ppo.rollout_len")
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _keys_to_data(tree):
+    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def _abstract_data(abstract):
+    """Abstract tree with key leaves replaced by their key-data shapes (shardings kept)."""
+    def one(x):
+        if _is_key(x):
+            data = jax.eval_shape(jax.random.key_data, x)
+            return jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=getattr(x, "sharding", None))
+        return x
+    return jax.tree.map(one, abstract)
+
+
+def _wrap_keys(tree, abstract):
+    return jax.tree.map(lambda x, a: jax.random.wrap_key_data(x) if _is_key(a) else x, tree, abstract)
+
+
+def _shapes(tree) -> dict:
+    return {jax.tree_util.keystr(p): list(x.shape) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def manager(run_dir: str, keep: int) -> ocp.CheckpointManager:
+    """A synchronous CheckpointManager over `<run_dir>/checkpoints`, keeping the last `keep`."""
+    return ocp.CheckpointManager(
+        os.path.abspath(os.path.join(run_dir, "checkpoints")),
+        options=ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=True),
+        item_names=("state", "meta", "extra"))
+
+
+def save(mngr: ocp.CheckpointManager, step: int, state: Any, config_json: str, extra: dict | None = None) -> None:
+    """Write checkpoint `step`: state (any pytree; keys as data), the config, extra arrays."""
+    data = _keys_to_data(state)
+    items = {"state": ocp.args.StandardSave(data),
+             "meta": ocp.args.JsonSave({"config": json.loads(config_json), "step": int(step),
+                                        "shapes": _shapes(data)})}
+    if extra:
+        items["extra"] = ocp.args.StandardSave({k: np.asarray(v) for k, v in extra.items()})
+    mngr.save(int(step), args=ocp.args.Composite(**items))
+    mngr.wait_until_finished()
+
+
+def _get(cfg: dict, dotted: str):
+    for part in dotted.split("."):
+        cfg = cfg.get(part, {}) if isinstance(cfg, dict) else {}
+    return cfg
+
+
+def _flat(d, prefix=""):
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}.{k}" if prefix else k))
+    return out
+
+
+def config_mismatch(saved: dict, wanted: dict) -> list[str]:
+    """'key: saved vs wanted' for each binding config value (BINDING_KEYS) that differs."""
+    diffs = []
+    for key in BINDING_KEYS:
+        a, b = _flat(_get(saved, key), key), _flat(_get(wanted, key), key)
+        for k in sorted(set(a) | set(b)):
+            va, vb = a.get(k), b.get(k)
+            if json.dumps(va) != json.dumps(vb):
+                diffs.append(f"{k}: {va!r} (checkpoint) vs {vb!r} (now)")
+    return diffs
+
+
+def latest_step(run_dir: str) -> int | None:
+    mngr = manager(run_dir, keep=1_000_000)
+    return mngr.latest_step()
+
+
+def read_meta(run_dir: str, step: int | None = None) -> tuple[int, dict]:
+    """(step, saved config dict) of checkpoint `step` (default: the latest); FileNotFoundError if none."""
+    mngr = manager(run_dir, keep=1_000_000)
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint under {os.path.join(run_dir, 'checkpoints')}")
+    meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    return step, meta["config"]
+
+
+def check_compatible(run_dir: str, wanted_config: dict, step: int | None = None) -> int:
+    """Raise ValueError listing the binding config fields that differ from the checkpoint's; the step."""
+    step, saved = read_meta(run_dir, step)
+    diffs = config_mismatch(saved, wanted_config)
+    if diffs:
+        raise ValueError(f"checkpoint {run_dir} step {step} does not match this config: " + "; ".join(diffs))
+    return step
+
+
+def restore(mngr: ocp.CheckpointManager, step: int, abstract_state: Any, with_extra: bool = False):
+    """The state of checkpoint `step` shaped (and sharded) like `abstract_state` (jax.eval_shape
+    of the trainer's init, with shardings); ValueError naming the first leaf whose shape differs."""
+    target = _abstract_data(abstract_state)
+    saved = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]["shapes"]
+    wanted = _shapes(target)
+    for path in sorted(set(saved) | set(wanted)):
+        if saved.get(path) != wanted.get(path):
+            raise ValueError(f"checkpoint step {step}: state{path} has shape {saved.get(path)}, "
+                             f"this architecture needs {wanted.get(path)}")
+    items = {"state": ocp.args.StandardRestore(target)}
+    if with_extra:
+        items["extra"] = ocp.args.StandardRestore()
+    out = mngr.restore(step, args=ocp.args.Composite(**items))
+    state = _wrap_keys(out["state"], abstract_state)
+    return (state, out.get("extra")) if with_extra else state

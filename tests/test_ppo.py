@@ -1,0 +1,168 @@
+"""PPO pieces against independent references: GAE vs a NumPy loop, the loss vs a hand computation,
+the optimiser vs torch.optim.Adam, minibatches of whole sequences; and sharded training on two
+CPU devices vs one (a subprocess, since XLA_FLAGS must be set before JAX starts)."""
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+
+from configs.base import base_config
+from psljax import ppo
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def numpy_gae(r, v, done, trunc, boot, last, gamma, lam):
+    t_len, n = r.shape
+    adv = np.zeros((t_len, n))
+    for i in range(n):
+        nxt_adv = 0.0
+        for t in reversed(range(t_len)):
+            if done[t, i]:
+                nv = boot[t, i] if trunc[t, i] else 0.0
+                nxt_adv = 0.0
+            else:
+                nv = v[t + 1, i] if t + 1 < t_len else last[i]
+            delta = r[t, i] + gamma * nv - v[t, i]
+            nxt_adv = delta + gamma * lam * nxt_adv
+            adv[t, i] = nxt_adv
+    return adv, adv + v
+
+
+def test_gae_matches_numpy_loop_with_terminations_and_truncations():
+    rng = np.random.default_rng(0)
+    t_len, n = 9, 4
+    r, v, boot = (rng.normal(size=(t_len, n)).astype(np.float32) for _ in range(3))
+    last = rng.normal(size=n).astype(np.float32)
+    done = rng.uniform(size=(t_len, n)) < 0.3
+    trunc = done & (rng.uniform(size=(t_len, n)) < 0.5)
+    assert trunc.any() and (done & ~trunc).any()
+    adv, ret = ppo.gae(*map(jnp.asarray, (r, v, done, trunc, boot, last)), gamma=0.99, lam=0.95)
+    ref_adv, ref_ret = numpy_gae(r, v, done, trunc, boot, last, 0.99, 0.95)
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, ref_ret, rtol=1e-5, atol=1e-5)
+
+
+def test_ppo_loss_matches_hand_computation():
+    rng = np.random.default_rng(1)
+    n, a = 64, 6
+    logits = rng.normal(size=(n, a)).astype(np.float32)
+    action = rng.integers(0, a, n)
+    old_logp = (np.log(np.exp(logits) / np.exp(logits).sum(-1, keepdims=True))[np.arange(n), action]
+                + rng.normal(scale=0.3, size=n)).astype(np.float32)
+    value, old_value, adv, target = (rng.normal(size=n).astype(np.float32) for _ in range(4))
+    total, aux = ppo.ppo_loss(jnp.asarray(logits), jnp.asarray(value), jnp.asarray(action), jnp.asarray(old_logp),
+                              jnp.asarray(old_value), jnp.asarray(adv), jnp.asarray(target), 0.2, 0.5, 0.01)
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    ratio = p[np.arange(n), action] / np.exp(old_logp)
+    pg = -np.mean([min(rt * at, np.clip(rt, 0.8, 1.2) * at) for rt, at in zip(ratio, adv)])
+    v_clip = old_value + np.clip(value - old_value, -0.2, 0.2)
+    vl = 0.5 * np.mean(np.maximum((value - target) ** 2, (v_clip - target) ** 2))
+    ent = np.mean(-(p * np.log(p)).sum(-1))
+    np.testing.assert_allclose(aux["policy_loss"], pg, rtol=1e-5)
+    np.testing.assert_allclose(aux["value_loss"], vl, rtol=1e-5)
+    np.testing.assert_allclose(aux["entropy"], ent, rtol=1e-5)
+    np.testing.assert_allclose(total, pg + 0.5 * vl - 0.01 * ent, rtol=1e-5)
+    np.testing.assert_allclose(aux["clip_frac"], np.mean(np.abs(ratio - 1) > 0.2), rtol=1e-6)
+
+
+def test_optimizer_matches_torch_adam_with_weight_decay_and_clipping():
+    """Reference values (REFERENCE.md): grad-norm clip, then torch Adam with L2 weight decay."""
+    p = base_config().ppo
+    rng = np.random.default_rng(2)
+    w0 = rng.normal(size=(5, 3)).astype(np.float32)
+    grads = [rng.normal(scale=s, size=(5, 3)).astype(np.float32) for s in (1.0, 0.01, 3.0)]
+    tx = ppo.make_optimizer(p)
+    params = {"w": jnp.asarray(w0)}
+    state = tx.init(params)
+    tw = torch.nn.Parameter(torch.tensor(w0))
+    opt = torch.optim.Adam([tw], lr=p.lr, eps=p.adam_eps, weight_decay=p.weight_decay)
+    for g in grads:
+        updates, state = tx.update({"w": jnp.asarray(g)}, state, params)
+        params = jax.tree.map(lambda a, b: a + b, params, updates)
+        tw.grad = torch.tensor(g)
+        torch.nn.utils.clip_grad_norm_([tw], p.max_grad_norm)
+        opt.step()
+    np.testing.assert_allclose(params["w"], tw.detach().numpy(), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("num_shards", [1, 2, 4])
+def test_minibatches_are_whole_env_sequences_balanced_over_shards(num_shards):
+    n, m = 16, 2
+    idx = np.asarray(ppo.minibatch_indices(jax.random.key(0), n, m, num_shards))
+    assert idx.shape == (m, n // m)
+    assert sorted(idx.ravel().tolist()) == list(range(n))
+    block = n // num_shards
+    for row in idx:  # each minibatch takes the same number of envs from every device's block
+        assert np.bincount(row // block, minlength=num_shards).tolist() == [n // m // num_shards] * num_shards
+    other = np.asarray(ppo.minibatch_indices(jax.random.key(1), n, m, num_shards))
+    assert not np.array_equal(idx, other)
+
+
+def test_bad_batch_layout_is_named():
+    c = base_config()
+    c.ppo.num_envs, c.ppo.num_minibatches = 6, 4
+    with pytest.raises(ValueError, match="ppo.num_minibatches = 4"):
+        ppo.check_config(c, 1)
+    c.ppo.num_envs, c.ppo.num_minibatches = 2, 1
+    with pytest.raises(ValueError, match="ppo.num_envs = 2 does not divide over 4 devices"):
+        ppo.check_config(c, 4)
+
+
+def test_episode_means_divide_by_episode_count():
+    m = ppo.episode_means({"episode/count": np.array([2.0, 0.0]), "episode/success": np.array([1.0, 0.0]),
+                           "loss/loss": np.array([0.5, 0.7])})
+    np.testing.assert_allclose(m["episode/success"], [0.5, np.nan])
+    np.testing.assert_allclose(m["loss/loss"], [0.5, 0.7])
+
+
+# ----------------------------------------------------------------------------- two devices
+TWO_DEVICES = textwrap.dedent("""
+    import json, sys
+    sys.path.insert(0, {root!r})
+    import jax, numpy as np
+    jax.config.update("jax_compilation_cache_dir", {cache!r})
+    from configs.tiny import get_config
+    from psljax import experiment, ppo
+    assert jax.device_count() == 2, jax.devices()
+    config = get_config()
+    config.ppo.update(num_envs=4, rollout_len=4, epochs=1, num_minibatches=2, updates_per_chunk=1)
+    ex = experiment.build(config, {store_dir!r})
+    frozen = experiment.frozen_params(ex, config)
+    out = {{}}
+    for name, devices, shards in (("two", jax.devices(), None), ("one", jax.devices()[:1], 2)):
+        tr = ppo.make_train(config, ex.env, ex.clip_fn, mesh=ppo.make_mesh(devices), num_shards=shards)
+        runner = tr.init(jax.random.key(0), frozen)
+        assert len(runner.actors.prev_action.sharding.device_set) == len(devices)
+        p0 = jax.device_get(runner.learner.params)
+        runner, m = tr.update_chunk(runner, frozen)
+        out[name] = (p0, jax.device_get(runner.learner.params), jax.device_get(m))
+    (a0, a1, ma), (b0, b1, mb) = out["two"], out["one"]
+    leaves = lambda t: [np.asarray(x) for x in jax.tree.leaves(t)]
+    for x, y in zip(leaves(a0), leaves(b0)):
+        np.testing.assert_array_equal(x, y)
+    moved = max(float(np.abs(x - y).max()) for x, y in zip(leaves(b1), leaves(b0)))
+    diff = max(float(np.abs(x - y).max()) for x, y in zip(leaves(a1), leaves(b1)))
+    np.testing.assert_array_equal(ma["episode/count"], mb["episode/count"])
+    np.testing.assert_allclose(ma["loss/loss"], mb["loss/loss"], rtol=1e-4, atol=1e-6)
+    print("moved", moved, "diff", diff)
+    assert moved > 1e-4 and diff < 1e-3 * moved, (moved, diff)
+""")
+
+
+def test_two_devices_give_the_single_device_update(tmp_path):
+    """Envs sharded over 2 CPU devices (gradient mean over the global batch) == the same global
+    batch and minibatch layout on one device."""
+    from conftest import _CACHE  # the suite's persistent compilation cache
+    script = TWO_DEVICES.format(root=ROOT, cache=os.path.abspath(_CACHE), store_dir=str(tmp_path))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "moved" in res.stdout

@@ -1,0 +1,124 @@
+"""train.py end to end on the tiny recipe (one real 2-room house, real NavEnv, tiny random CLIP):
+exact resume, learning beats a random policy, CLI overrides and bad inputs failing early."""
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import train
+from configs.tiny import get_config
+from psljax import checkpoint, experiment
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("store-cache"))
+
+
+def params_of(runner):
+    return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(runner.learner.params))]
+
+
+def test_resume_continues_exactly(tmp_path, cache_dir):
+    """4 updates straight == 2 updates, then --resume for 2 more (identical parameters, counters,
+    and checkpoints written where the config says)."""
+    config = get_config()
+    per_update = config.ppo.num_envs * config.ppo.rollout_len
+    config.total_steps = 4 * per_update
+    straight, _ = train.train(config, str(tmp_path / "straight"), cache_dir=cache_dir, progress=False)
+
+    config = get_config()
+    config.total_steps = 2 * per_update
+    train.train(config, str(tmp_path / "split"), cache_dir=cache_dir, progress=False)
+    args, overrides = train.parse_args(["--resume", str(tmp_path / "split"), f"--config.total_steps={4 * per_update}",
+                                        "--no-progress", f"--cache-dir={cache_dir}"])
+    cfg, run_dir = train.resolve_config(args, overrides)
+    resumed, last = train.train(cfg, run_dir, resume=True, cache_dir=cache_dir, progress=False)
+
+    assert int(resumed.learner.update_step) == int(straight.learner.update_step) == 4
+    for a, b in zip(params_of(straight), params_of(resumed)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(jax.random.key_data(straight.learner.key), jax.random.key_data(resumed.learner.key))
+    assert last["env_steps"] == 4 * per_update
+    rows = open(tmp_path / "split" / "metrics.csv").read().strip().splitlines()
+    assert len(rows) == 1 + 4 and rows[0].startswith("env_steps,")
+    assert checkpoint.latest_step(str(tmp_path / "split")) == 4
+    saved = json.load(open(tmp_path / "split" / "config.json"))
+    assert saved["ppo"]["num_envs"] == config.ppo.num_envs
+
+
+def test_checkpoint_of_another_architecture_is_refused_before_building(tmp_path, cache_dir):
+    config = get_config()
+    config.total_steps = config.ppo.num_envs * config.ppo.rollout_len * 2
+    train.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
+    config.agent.core_hidden = 32
+    with pytest.raises(ValueError, match=r"agent.core_hidden: 64 \(checkpoint\) vs 32 \(now\)"):
+        train.train(config, str(tmp_path), resume=True, cache_dir="/nonexistent/never-built", progress=False)
+
+
+def test_training_beats_a_random_policy(tmp_path, cache_dir):
+    """ImageNav on one small house: the sampled policy's success over the last updates of a short
+    run clearly beats uniformly random actions on the same env (fixed seeds)."""
+    config = get_config()
+    config.total_steps = 40 * config.ppo.num_envs * config.ppo.rollout_len
+    runner, _ = train.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
+    rows = [dict(zip(h, map(float, r.split(",")))) for h in [open(tmp_path / "metrics.csv").readline().strip().split(",")]
+            for r in open(tmp_path / "metrics.csv").read().strip().splitlines()[1:]]
+    tail = rows[-8:]
+    trained = sum(r["episode/success"] * r["episode/count"] for r in tail) / sum(r["episode/count"] for r in tail)
+
+    env = experiment.build(config, cache_dir).env
+    n, steps = 64, 96
+
+    @jax.jit
+    def random_success(key):
+        states = jax.vmap(env.reset)(jax.random.split(key, n))
+
+        def step(s, k):
+            s = jax.vmap(env.step)(s, jax.random.randint(k, (n,), 0, 6))
+            return s, (s.done, s.metrics["success"])
+        _, (done, succ) = jax.lax.scan(step, states, jax.random.split(key, steps))
+        return jnp.sum(done * succ) / jnp.sum(done)
+
+    random = float(random_success(jax.random.key(1)))
+    print(f"success: trained {trained:.3f}, random {random:.3f}")
+    assert trained > random + 0.15, (trained, random)
+
+
+def test_cli_overrides_and_variants():
+    args, overrides = train.parse_args(["--config=configs/psl.py:spm_gvs", "--config.ppo.num_envs=512",
+                                        "--config.store.pitches_deg=(0, 30)", "--config.augment.enabled=false"])
+    config, run_dir = train.resolve_config(args, overrides)
+    assert config.ppo.num_envs == 512 and config.store.pitches_deg == (0, 30) and config.augment.enabled is False
+    assert config.name == "psl-spm_gvs" and config.agent.kind == "psl" and config.env.reward_type == "zson"
+    assert os.path.basename(run_dir).startswith("psl-spm_gvs-")
+    with pytest.raises(ValueError, match="unknown config key 'ppo.num_env'; did you mean 'ppo.num_envs'"):
+        train.resolve_config(*train.parse_args(["--config.ppo.num_env=3"]))
+    with pytest.raises(ValueError, match="ppo.lr=fast: not a float literal"):
+        train.resolve_config(*train.parse_args(["--config.ppo.lr=fast"]))
+    with pytest.raises(ValueError, match="unknown ablation row 'nope'"):
+        train.resolve_config(*train.parse_args(["--config=configs/psl.py:nope"]))
+
+
+@pytest.mark.parametrize("override,error,match", [
+    ({"ppo.num_minibatches": 3}, ValueError, "ppo.num_minibatches = 3 does not divide"),
+    ({"env.goal_store": "/nonexistent/store.npz"}, FileNotFoundError, "env.goal_store = '/nonexistent/store.npz'"),
+    ({"env.houses": "train"}, ValueError, "env.houses = 'train'"),
+    ({"agent.core": "rnn"}, ValueError, "agent.core = 'rnn'"),
+])
+def test_bad_inputs_fail_before_compiling(tmp_path, cache_dir, override, error, match):
+    config = get_config()
+    for k, v in override.items():
+        section, field = k.split(".")
+        config[section][field] = v
+    with pytest.raises(error, match=match):
+        train.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
+
+
+def test_nonfinite_loss_names_the_update():
+    metrics = {"loss/loss": np.array([0.3, np.nan, 0.1]), "update_step": np.array([7, 8, 9])}
+    assert train.first_nonfinite(metrics) == 8
+    assert train.first_nonfinite({"loss/loss": np.array([0.3]), "update_step": np.array([7])}) is None

@@ -1,0 +1,233 @@
+"""Train a PSL (or baseline) agent: `python train.py` trains configs/default.py.
+
+  python train.py --config=configs/psl.py --config.ppo.num_envs=512 --name=psl-big
+  python train.py --config=configs/psl.py:spm_gvs          # a row of the paper's Table 4
+  python train.py --resume runs/default-20260101-120000    # continue exactly where it stopped
+
+Writes runs/<name>-<YYYYmmdd-HHMMSS>/ (config.json, metrics.csv, TensorBoard events, orbax
+checkpoints). The loop only calls the jitted `update_chunk`; Ctrl-C writes a final checkpoint; a
+non-finite loss stops training, naming the update, and keeps the last good checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import datetime
+import difflib
+import importlib.util
+import json
+import math
+import os
+import sys
+import time
+
+from ml_collections import ConfigDict
+
+DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "default.py")
+
+
+# ----------------------------------------------------------------------------- config
+def load_config_file(spec: str) -> ConfigDict:
+    """'path.py' or 'path.py:arg' -> get_config() or get_config(arg) of that file."""
+    path, _, arg = spec.partition(":")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"--config={spec}: no such file {path!r}")
+    root = os.path.dirname(os.path.abspath(__file__))
+    if root not in sys.path:
+        sys.path.insert(0, root)
+    mod_spec = importlib.util.spec_from_file_location(f"_config_{os.path.basename(path)[:-3]}", path)
+    module = importlib.util.module_from_spec(mod_spec)
+    mod_spec.loader.exec_module(module)
+    return module.get_config(arg) if arg else module.get_config()
+
+
+def flat_keys(config: ConfigDict, prefix: str = "") -> list[str]:
+    out = []
+    for k, v in config.items():
+        name = f"{prefix}{k}"
+        out.extend(flat_keys(v, name + ".") if isinstance(v, ConfigDict) else [name])
+    return out
+
+
+def _parse_value(text: str, current, key: str):
+    """Command-line text -> a value of the type of `current` (ml_collections override style)."""
+    if isinstance(current, bool):
+        if text.lower() in ("true", "1", "yes"):
+            return True
+        if text.lower() in ("false", "0", "no"):
+            return False
+        raise ValueError(f"--config.{key}={text}: expected true or false")
+    if isinstance(current, str):
+        return text
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError) as err:
+        if current is None:
+            return text
+        raise ValueError(f"--config.{key}={text}: not a {type(current).__name__} literal") from err
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if isinstance(current, (tuple, list)) and isinstance(value, (tuple, list)):
+        value = tuple(value)
+    if current is not None and not isinstance(value, type(current)):
+        raise ValueError(f"--config.{key}={text}: expected a {type(current).__name__}, got {type(value).__name__}")
+    return value
+
+
+def apply_overrides(config: ConfigDict, overrides: list[str]) -> ConfigDict:
+    """Apply '--config.a.b=value' overrides; an unknown key is an error naming the closest one."""
+    valid = flat_keys(config)
+    for item in overrides:
+        body = item[len("--config."):]
+        key, sep, text = body.partition("=")
+        if not sep:
+            raise ValueError(f"{item}: expected --config.<key>=<value>")
+        if key not in valid:
+            close = difflib.get_close_matches(key, valid, n=1, cutoff=0.0)
+            raise ValueError(f"unknown config key {key!r}" + (f"; did you mean {close[0]!r}?" if close else ""))
+        *sections, field = key.split(".")
+        node = config
+        for s in sections:
+            node = node[s]
+        node[field] = _parse_value(text, node[field], key)
+    return config
+
+
+def parse_args(argv: list[str]):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=DEFAULT_CONFIG, help="recipe file, optionally 'file.py:variant'")
+    p.add_argument("--workdir", default="runs", help="parent folder of run directories")
+    p.add_argument("--name", default="", help="run name (default: the config's name)")
+    p.add_argument("--resume", default="", metavar="RUN_DIR", help="continue this run from its latest checkpoint")
+    p.add_argument("--cache-dir", default=".cache", help="where goal-view stores built on the fly are kept")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still printed)")
+    overrides = [a for a in argv if a.startswith("--config.")]
+    args = p.parse_args([a for a in argv if not a.startswith("--config.")])
+    return args, overrides
+
+
+def resolve_config(args, overrides) -> tuple[ConfigDict, str]:
+    """(config, run_dir). A resumed run starts from its own config.json."""
+    if args.resume:
+        path = os.path.join(args.resume, "config.json")
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"--resume {args.resume}: no config.json in it")
+        with open(path) as f:
+            config = ConfigDict(json.load(f))
+        return apply_overrides(config, overrides), args.resume
+    config = apply_overrides(load_config_file(args.config), overrides)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return config, os.path.join(args.workdir, f"{args.name or config.name}-{stamp}")
+
+
+# ----------------------------------------------------------------------------- training loop
+def _row(metrics: dict, i: int) -> dict:
+    return {k: v[i] for k, v in metrics.items()}
+
+
+def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str = ".cache",
+          progress: bool = True):
+    """Train `config` into `run_dir` (checks, builds, compiles, loops). Returns (the final training
+    state `ppo.Runner`, the last update's metrics). Raises FloatingPointError on a non-finite loss."""
+    import jax
+    from tqdm import tqdm
+
+    from psljax import checkpoint, experiment, networks, ppo
+    from psljax.run_log import RunLog
+
+    if config.distributed:
+        jax.distributed.initialize()
+    networks.agent_config(config.agent)  # architecture errors before any house is built
+    ppo.check_config(config, jax.device_count())
+    config_json = config.to_json(indent=1)
+    mngr = checkpoint.manager(run_dir, int(config.log.keep_checkpoints))
+    if resume:
+        step = checkpoint.check_compatible(run_dir, json.loads(config_json))
+
+    t0 = time.time()
+    ex = experiment.build(config, cache_dir)
+    trainer = ppo.make_train(config, ex.env, ex.clip_fn)
+    frozen = jax.device_put(experiment.frozen_params(ex, config), trainer.shardings.learner)
+    key = jax.random.key(int(config.seed))
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        f.write(config_json)
+    print(f"run {run_dir}: {jax.device_count()} device(s) {jax.devices()[0].platform}, "
+          f"{config.ppo.num_envs} envs, {trainer.steps_per_update} steps/update, set-up {time.time() - t0:.1f}s")
+
+    t0 = time.time()
+    if resume:
+        abstract = jax.eval_shape(trainer.init, key, frozen)
+        abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract,
+                                _leaf_shardings(abstract, trainer.shardings))
+        runner = checkpoint.restore(mngr, step, abstract)
+        print(f"resumed from update {step}")
+    else:
+        runner = trainer.init(key, frozen)
+    compiled = trainer.update_chunk.lower(runner, frozen).compile()
+    jax.block_until_ready(runner)
+    print(f"compile {time.time() - t0:.1f}s")
+
+    def save(r):
+        checkpoint.save(mngr, int(r.learner.update_step), r, config_json)
+
+    log = RunLog(run_dir, bool(config.log.tensorboard))
+    total = int(config.total_steps)
+    done = float(runner.learner.env_steps)
+    next_ckpt = (math.floor(done / config.log.checkpoint_every) + 1) * config.log.checkpoint_every
+    bar = tqdm(total=total, initial=int(done), unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
+    last, t_train = {}, time.time()
+    try:
+        while done < total:
+            t = time.time()
+            new_runner, metrics = compiled(runner, frozen)
+            metrics = ppo.episode_means(jax.device_get(metrics))
+            runner = new_runner
+            sps = trainer.steps_per_update * len(metrics["loss/loss"]) / (time.time() - t)
+            bad = first_nonfinite(metrics)
+            if bad is not None:
+                raise FloatingPointError(f"non-finite loss at update {bad}; training stopped, the last good "
+                                         f"checkpoint is kept in {run_dir}")
+            for i in range(len(metrics["loss/loss"])):
+                last = dict(_row(metrics, i), sps=sps)
+                log.write(int(last["env_steps"]), last)
+            done = float(last["env_steps"])
+            bar.update(int(done) - bar.n)
+            bar.set_postfix(sps=f"{sps:.0f}", ret=f"{last['episode/return']:.2f}",
+                            success=f"{last.get('episode/success', float('nan')):.2f}")
+            if done >= next_ckpt:
+                save(runner)
+                next_ckpt = (math.floor(done / config.log.checkpoint_every) + 1) * config.log.checkpoint_every
+    except KeyboardInterrupt:
+        print("interrupted: writing a final checkpoint")
+    finally:
+        bar.close()
+        log.close()
+    if not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(runner)):
+        save(runner)
+    print(f"trained {done:.0f} steps in {time.time() - t_train:.1f}s; run dir {run_dir}")
+    return runner, last
+
+
+def first_nonfinite(metrics: dict) -> int | None:
+    """The update number of the first update in a chunk whose loss is not finite, else None."""
+    import numpy as np
+    bad = np.flatnonzero(~np.isfinite(np.asarray(metrics["loss/loss"])))
+    return int(metrics["update_step"][bad[0]]) if len(bad) else None
+
+
+def _leaf_shardings(abstract, prefix):
+    """Expand the trainer's sharding prefix (Runner(learner=..., actors=...)) to every leaf."""
+    import jax
+    return type(abstract)(jax.tree.map(lambda _: prefix.learner, abstract.learner),
+                          jax.tree.map(lambda _: prefix.actors, abstract.actors))
+
+
+def main(argv=None):
+    args, overrides = parse_args(sys.argv[1:] if argv is None else argv)
+    config, run_dir = resolve_config(args, overrides)
+    return train(config, run_dir, resume=bool(args.resume), cache_dir=args.cache_dir, progress=not args.no_progress)
+
+
+if __name__ == "__main__":
+    main()
