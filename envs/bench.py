@@ -1,8 +1,8 @@
 """Environment throughput: `python -m envs.bench --num-envs N --size 64 128 --house-primitives 150`.
 
 Prints env-steps/s for (a) motion and collision alone (MJX, random actions), (b) rendering alone
-(RGB-D at random poses), (c) the full `NavEnv.step_batch` with rendering and automatic resets, for
-each image size, plus the device, the houses' primitive and proxy counts and compile times.
+(RGB-D at random poses), (c) the full `NavEnv.step_batch` with rendering and automatic resets
+(and, with --vmapped-step, `jax.vmap(NavEnv.step)`), for each image size, plus the device, the houses' primitive and proxy counts and compile times.
 Every figure is the best of `--repeats` runs of a jitted `lax.scan` over `--steps` steps (so the
 host is out of the loop). `--out file.json` also writes the figures. Runs unchanged on GPU.
 """
@@ -19,7 +19,7 @@ import numpy as np
 
 from envs import physics, render
 from envs.config import CameraConfig, TaskConfig
-from envs.nav_env import NavEnv, build_houses, random_goal_views
+from envs.nav_env import NUM_ACTIONS, NavEnv, build_houses, random_goal_views
 from envs.scene import generate_house, house_seeds
 
 
@@ -63,28 +63,31 @@ def bench_render(env: NavEnv, states, steps: int, repeats: int, size: int) -> di
     house = states.episode.house
     position = jnp.concatenate([states.agent_xy, jnp.full_like(states.agent_xy[:, :1], env.agent.camera_height)], -1)
 
-    def run(yaw0, pitch):
+    def run(packed, yaw0, pitch):
         def body(yaw, _):
-            rgb, depth = render.render_batch(env.houses.packed, house, position, yaw, pitch, height=size, width=size,
+            rgb, depth = render.render_batch(packed, house, position, yaw, pitch, height=size, width=size,
                                              hfov_deg=env.camera.hfov_deg, max_depth=env.camera.max_depth,
                                              **env.render_options)
             return yaw + math.radians(30.0), rgb[:, 0, 0, 0] + depth[:, 0, 0]
         return jax.lax.scan(body, yaw0, None, length=steps)[1]
 
-    compile_s, run_s = _timed(run, (states.agent_yaw, states.camera_pitch), repeats)
+    compile_s, run_s = _timed(run, (env.houses.packed, states.agent_yaw, states.camera_pitch), repeats)
     return {"compile_s": compile_s, "steps_per_s": house.shape[0] * steps / run_s}
 
 
-def bench_step(env: NavEnv, states, steps: int, repeats: int) -> dict:
-    """(c) the full batched step (motion, collision, reward, metrics, auto-reset, rendering)."""
-    def run(states, key):
+def bench_step(env: NavEnv, states, steps: int, repeats: int, batched: bool = True) -> dict:
+    """(c) the full step (motion, collision, reward, metrics, auto-reset, rendering): `step_batch`
+    (one renderer call per batch), or `jax.vmap(step)` when not `batched`."""
+    def run(env, states, key):
+        step = env.step_batch if batched else jax.vmap(env.step)
+
         def body(s, k):
-            actions = jax.random.randint(k, s.reward.shape, 0, env.action_size)
-            s = env.step_batch(s, actions)
+            actions = jax.random.randint(k, s.reward.shape, 0, NUM_ACTIONS)
+            s = step(s, actions)
             return s, s.reward
         return jax.lax.scan(body, states, jax.random.split(key, steps))
 
-    compile_s, run_s = _timed(run, (states, jax.random.key(2)), repeats)
+    compile_s, run_s = _timed(run, (env, states, jax.random.key(2)), repeats)
     return {"compile_s": compile_s, "steps_per_s": states.reward.shape[0] * steps / run_s}
 
 
@@ -98,6 +101,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--steps", type=int, default=20, help="steps per timed scan")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--reward-type", default="psl")
+    parser.add_argument("--vmapped-step", action="store_true", help="also time jax.vmap(env.step)")
+    parser.add_argument("--render-method", default=None, help="renderer strategy (envs.render.METHODS)")
     parser.add_argument("--out", default=None, help="write the figures as JSON here")
     args = parser.parse_args(argv)
     for name in ("num_envs", "num_houses", "num_goals", "steps", "repeats", "house_primitives"):
@@ -126,12 +131,15 @@ def main(argv=None) -> dict:
     goal_views = random_goal_views(houses, num_views=4, dim=64, seed=0)
     for i, size in enumerate(args.size):
         camera = CameraConfig(height=size, width=size)
-        env = NavEnv(houses, goal_views, reward_type=args.reward_type, task=TaskConfig(), camera=camera)
-        states = jax.jit(env.reset_batch)(jax.random.split(jax.random.key(0), args.num_envs))
+        env = NavEnv(houses, goal_views, reward_type=args.reward_type, task=TaskConfig(), camera=camera,
+                     render_options=None if args.render_method is None else {"method": args.render_method})
+        states = jax.jit(NavEnv.reset_batch)(env, jax.random.split(jax.random.key(0), args.num_envs))
         if i == 0:
             row("(a) motion + collision", None, bench_physics(env, states, args.steps, args.repeats))
         row("(b) render rgb-d", size, bench_render(env, states, args.steps, args.repeats, size))
-        row("(c) full step", size, bench_step(env, states, args.steps, args.repeats))
+        row("(c) full step_batch", size, bench_step(env, states, args.steps, args.repeats))
+        if args.vmapped_step:
+            row("(c) full vmap(step)", size, bench_step(env, states, args.steps, args.repeats, batched=False))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(figures, f, indent=1)

@@ -188,9 +188,15 @@ def _where(cond, a, b):
     return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
+@jax.tree_util.register_pytree_node_class
 class NavEnv(brax.envs.base.Env):
     """ImageNav over a stacked house set (module docstring). Pure and jittable; one environment
     per call (vmap to batch).
+
+    NavEnv is a pytree whose leaves are the house arrays, the goal-view table and the MJX model:
+    pass it as an argument of the jitted function (`jax.jit(NavEnv.step_batch)(env, states,
+    actions)`) so that a large house set is an input of the compiled program; closed over, jit
+    embeds every array in the program as a constant.
 
     houses: `Houses` for S houses; goal_views: `GoalViews` for their pool goals;
     reward_type: 'zson' (full camera rotation) or 'psl' (yaw only, paper Eq. 2);
@@ -208,9 +214,21 @@ class NavEnv(brax.envs.base.Env):
         self.houses = jax.tree.map(jnp.asarray, houses)
         self.goal_views = jax.tree.map(jnp.asarray, goal_views)
         self.task, self.agent, self.camera, self.goal_rgb = task, agent, camera, goal_rgb
-        # Closed over by reset/step (an MJX model passed as a jit argument recompiles every call).
         _, self.mjx_model = physics.make_template(collision_slots, agent)
         self.render_options = dict(render_options or {})
+
+    def tree_flatten(self):
+        static = (self.reward_type, self.task, self.agent, self.camera, self.goal_rgb,
+                  tuple(sorted(self.render_options.items())))
+        return (self.houses, self.goal_views, self.mjx_model), static
+
+    @classmethod
+    def tree_unflatten(cls, static, leaves):
+        env = object.__new__(cls)
+        env.houses, env.goal_views, env.mjx_model = leaves
+        env.reward_type, env.task, env.agent, env.camera, env.goal_rgb, options = static
+        env.render_options = dict(options)
+        return env
 
     # -- brax Env interface ----------------------------------------------------------------------
     @property

@@ -34,8 +34,10 @@ def world():
     env = NavEnv(houses, gv, reward_type="psl", task=TASK, camera=CameraConfig(height=SIZE, width=SIZE),
                  render_options=dict(method="brute"))
     grids = [geodesic.occupancy_grid(s) for s in scenes]
-    return dict(env=env, scenes=scenes, grids=grids, gv=gv, reset=jax.jit(env.reset_batch),
-                step=jax.jit(env.step_batch), vreset=jax.jit(jax.vmap(env.reset)))
+    # The env is a jit argument (its arrays are program inputs), or closed over (constants).
+    reset, step = jax.jit(NavEnv.reset_batch), jax.jit(NavEnv.step_batch)
+    return dict(env=env, scenes=scenes, grids=grids, gv=gv, reset=lambda keys: reset(env, keys),
+                step=lambda s, a: step(env, s, a), vreset=jax.jit(jax.vmap(env.reset)))
 
 
 @pytest.fixture(scope="module")
