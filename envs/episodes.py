@@ -209,7 +209,7 @@ def stack_pools(pools: list[HouseGoals], task: TaskConfig = TaskConfig(), field_
         origin=jnp.asarray(np.stack([p.grid.origin for p in pools]).astype(np.float32)),
         goal_xy=jnp.asarray(np.stack([p.goal_xy for p in pools]).astype(np.float32)),
         goal_field=jnp.asarray(np.stack([
-            pad(geodesic.device_field(p.fields, np.float32), (g, hm, wm), geodesic.UNREACHABLE)
+            pad(geodesic.device_field(p.fields, cell, np.float32), (g, hm, wm), geodesic.UNREACHABLE)
             for p in pools]).astype(field_dtype)),
         nav_cells=jnp.asarray(np.stack([pad(p.nav_cells.astype(np.int32), (nm, 2), 0) for p in pools])),
         num_nav=jnp.asarray(np.array([len(p.nav_cells) for p in pools], np.int32)),
@@ -784,7 +784,7 @@ def build_eval_episodes(eps: list[dict], scenes: list[Scene], agent: AgentConfig
             except ValueError as e:
                 raise ValueError(f"episode {ep['episode_id']}: {e}") from None
             field_of[key] = len(fields)
-            fields.append(geodesic.device_field(field, np.float32))
+            fields.append(geodesic.device_field(field, cell, np.float32))
         f = field_of[key]
         start = np.array(ep["start_position"][:2])
         iy, ix = geodesic.world_to_cell_np(grids[h], start)

@@ -19,6 +19,7 @@ metric; `lookup` gathers them inside jit.
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import flax.struct
@@ -234,9 +235,26 @@ def geodesic_distance(grid: Grid, a_xy, b_xy) -> float:
     return float(distance_field(grid, b_xy)[ia[0], ia[1]])
 
 
-def device_field(field: np.ndarray, dtype=jnp.float32) -> np.ndarray:
-    """Host field (inf = unreachable) -> finite array for the device, UNREACHABLE where no path."""
-    return np.where(np.isfinite(field), np.minimum(field, UNREACHABLE), UNREACHABLE).astype(dtype)
+def device_field(field: np.ndarray, cell: float, dtype=jnp.float32, margin: int = 2) -> np.ndarray:
+    """Host field(s) (..., H, W) (inf = unreachable) on a grid of `cell` m -> finite array for
+    the device.
+
+    A collision-free agent can stand where its NEAREST cell centre is blocked (up to half a
+    diagonal, 0.035 m at 0.05 m cells, from the position that was tested), so the reachable
+    values are extended `margin` cells into blocked cells: each such cell takes the smallest
+    neighbour value plus the step length (the path first steps back onto free floor).
+    Everything else is UNREACHABLE.
+    """
+    out = np.asarray(field, np.float64)
+    steps = [(dy, dx, cell * math.hypot(dy, dx)) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+    h, w = out.shape[-2:]
+    for _ in range(margin):
+        padded = np.pad(out, [(0, 0)] * (out.ndim - 2) + [(1, 1), (1, 1)], constant_values=np.inf)
+        best = np.full_like(out, np.inf)
+        for dy, dx, length in steps:
+            best = np.minimum(best, padded[..., 1 + dy:1 + dy + h, 1 + dx:1 + dx + w] + length)
+        out = np.where(np.isfinite(out), out, best)
+    return np.where(np.isfinite(out), np.minimum(out, UNREACHABLE), UNREACHABLE).astype(dtype)
 
 
 # ----------------------------------------------------------------------------------------------

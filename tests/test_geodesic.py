@@ -198,18 +198,43 @@ def test_geodesic_distance_and_bad_goals(grid):
         geodesic.distance_field(grid, (10.0, 1.0))
 
 
-def test_device_lookup_is_a_jittable_gather(grid):
+def _extended_ref(field, cell, iy, ix, margin=2):
+    """Device value of cell (iy, ix): the field where finite, else, within `margin` cells
+    (Chebyshev) of finite cells, the least field + octile distance over the nearest ring."""
+    if np.isfinite(field[iy, ix]):
+        return min(field[iy, ix], geodesic.UNREACHABLE)
+    h, w = field.shape
+    for ring in range(1, margin + 1):
+        best = math.inf
+        for qy in range(max(0, iy - ring), min(h, iy + ring + 1)):
+            for qx in range(max(0, ix - ring), min(w, ix + ring + 1)):
+                a, b = abs(qy - iy), abs(qx - ix)
+                if np.isfinite(field[qy, qx]):
+                    best = min(best, field[qy, qx] + cell * (max(a, b) - min(a, b) + math.sqrt(2) * min(a, b)))
+        if best < math.inf:
+            return best
+    return geodesic.UNREACHABLE
+
+
+def test_device_lookup_is_a_jittable_gather(scene, grid):
     field = geodesic.distance_field(grid, (5.2, 0.5))
-    dev = geodesic.device_field(field, jnp.float16)
+    dev = geodesic.device_field(field, grid.cell, jnp.float16)
     assert np.isfinite(dev.astype(np.float32)).all()
-    assert (dev[~np.asarray(grid.free)] == geodesic.UNREACHABLE).all()
     rng = np.random.default_rng(1)
     xy = rng.uniform([-0.5, -0.5], [6.5, 3.0], (8, 5, 2)).astype(np.float32)
-    got = jax.jit(jax.vmap(geodesic.lookup, in_axes=(None, None, None, 0)), static_argnums=2)(
-        jnp.asarray(dev), jnp.asarray(grid.origin), grid.cell, jnp.asarray(xy))
+    lookup = jax.jit(jax.vmap(geodesic.lookup, in_axes=(None, None, None, 0)), static_argnums=2)
+    got = lookup(jnp.asarray(dev), jnp.asarray(grid.origin), grid.cell, jnp.asarray(xy))
     assert got.shape == (8, 5) and got.dtype == jnp.float32
     for p, g in zip(xy.reshape(-1, 2), np.asarray(got).reshape(-1)):
         iy, ix = geodesic.world_to_cell_np(grid, p)
         inside = 0 <= iy < grid.shape[0] and 0 <= ix < grid.shape[1]
-        want = min(field[iy, ix], geodesic.UNREACHABLE) if inside else geodesic.UNREACHABLE
+        want = _extended_ref(field, grid.cell, iy, ix) if inside else geodesic.UNREACHABLE
         assert g == pytest.approx(want, rel=1e-3)
+    # Every collision-free pose reads a finite distance, even where its nearest cell is blocked.
+    boxes, _ = geodesic.footprint_boxes(scene)
+    pts = rng.uniform([0.0, 0.0], [6.0, 2.5], (4000, 2))
+    ok = geodesic.rect_distance(pts, boxes).min(-1) >= 0.18
+    cells = geodesic.world_to_cell_np(grid, pts[ok])
+    assert (~np.asarray(grid.free)[cells[:, 0], cells[:, 1]]).any()
+    d = np.asarray(lookup(jnp.asarray(dev), jnp.asarray(grid.origin), grid.cell, jnp.asarray(pts[ok], jnp.float32)))
+    assert (d < geodesic.UNREACHABLE).all()
