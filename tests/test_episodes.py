@@ -286,6 +286,13 @@ def test_instancenav_describes_only_distinguishable_instances(furnished, dataset
         assert cam["yaw"] == pytest.approx(math.atan2(d[1], d[0]), abs=1e-3)
         assert cam["pitch"] == pytest.approx(math.atan2(d[2], math.hypot(d[0], d[1])), abs=1e-3)
         assert rays.fraction(cam["position"], obj) >= episodes.MIN_GOAL_IMAGE_FRACTION
+    for ep in eps:  # no other same-category instance gets the same text
+        text = episodes.describe(furnished, furnished.objects[ep["goal_object_id"]])
+        for other in furnished.objects:
+            if other.category == ep["object_category"] and other.object_id != ep["goal_object_id"]:
+                twin_text = episodes.describe(furnished, other)
+                assert (twin_text["intrinsic_attributes"], twin_text["extrinsic_attributes"]) != (
+                    text["intrinsic_attributes"], text["extrinsic_attributes"])
     chair = next(ep for ep in eps if ep["goal_object_id"] == 4)["attribute_data"]
     assert chair["extrinsic_attributes"].endswith("in the living room")
     plant = next(ep for ep in eps if ep["goal_object_id"] == 1)["attribute_data"]
