@@ -7,6 +7,10 @@ the floor takes the colour and material of the room whose rectangle contains the
 
 `pack_scene` turns a Scene into fixed-shape arrays (`PackedScene`) padded to a primitive budget so
 that one compiled program serves every house; `stack_scenes` stacks several for batched worlds.
+
+`generate_house(seed)` builds a house deterministically from its seed; the seed also fixes the
+split (`SPLIT_SEEDS`, `split_of`, `house_seeds`), so train, val and test houses never coincide.
+Furniture designs (parts in an object's own frame) live in `envs.furniture`.
 """
 from __future__ import annotations
 
