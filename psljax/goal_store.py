@@ -260,7 +260,10 @@ def load_goal_store(path: str, clip_id: str | None = None, settings: StoreSettin
     """Read a store; ValueError if the file is bad (see `load_checked_npz`), if it was made with a
     CLIP model other than `clip_id`, or with settings other than `settings` (names each field)."""
     arrays, meta = load_checked_npz(path, _STORE_ARRAYS, "goal-view store")
-    found = StoreSettings(**meta["settings"])
+    try:
+        found = StoreSettings(**meta["settings"])
+    except (TypeError, KeyError) as e:
+        raise ValueError(f"goal-view store {path}: its settings do not fit StoreSettings: {e}") from None
     if clip_id is not None and found.clip_id != clip_id:
         raise ValueError(f"goal-view store {path} was made with CLIP model {found.clip_id!r}, "
                          f"but {clip_id!r} is in use")
@@ -314,13 +317,13 @@ def make_view_embedder(clip, settings: StoreSettings) -> Callable:
 
     if clip.model_id != settings.clip_id:
         raise ValueError(f"store settings name CLIP model {settings.clip_id!r}, but {clip.model_id!r} was given")
-    encode = jax.jit(lambda params, rgb: encode_image(clip, params, rgb))
+    encode = jax.jit(encode_image, static_argnums=0)  # the bundle hashes by identity: one compile per model
 
     def embed(packed, position, yaw, pitch):
         rgb, _ = render.render_batch(packed, jnp.zeros(yaw.shape, jnp.int32), position, yaw, pitch,
                                      height=settings.image_size, width=settings.image_size,
                                      hfov_deg=settings.hfov_deg)
-        return encode(clip.params["image"], rgb)
+        return encode(clip, clip.params["image"], rgb)
     return embed
 
 

@@ -142,6 +142,15 @@ def build_support_bank(embeddings, *, threshold: float = PAPER_THRESHOLD, capaci
     return add_to_bank(bank, embeddings, chunk_size)
 
 
+def support_bank_from_store(store, *, threshold: float = PAPER_THRESHOLD, capacity: int = DEFAULT_CAPACITY,
+                            dtype=jnp.float16, chunk_size: int = 1024) -> SupportBank:
+    """The bank of a goal-view store's kept views (`psljax.goal_store.GoalViewStore`), offered in
+    house, goal, view order (the goal images training shows), with the store's CLIP id."""
+    emb = np.asarray(store.embeddings, np.float32)
+    return build_support_bank(emb.reshape(-1, emb.shape[-1]), threshold=threshold, capacity=capacity,
+                              clip_id=store.settings.clip_id, dtype=dtype, chunk_size=chunk_size)
+
+
 # ----------------------------------------------------------------------------------------------
 # Retrieval (Eq. 3).
 
@@ -272,8 +281,9 @@ def load_support_bank(path: str, clip_id: str | None = None) -> SupportBank:
 
 
 def benchmark(num_bank: int = 100_000, dim: int = 1024, batch_sizes=(1, 16, 64, 256),
-              chunk_size: int = 8192, dtype=jnp.float16, repeats: int = 5) -> list[dict]:
-    """Time `semantic_expansion` on a random (num_bank, dim) bank; one row per query batch size.
+              chunk_size: int | None = 8192, dtype=jnp.float16, repeats: int = 5) -> list[dict]:
+    """Time `semantic_expansion` on a random (num_bank, dim) bank; one row per query batch size
+    (chunk_size None: the whole bank as one chunk, i.e. the plain two-matmul form).
 
     GB/s counts the bank read once per batch (num_bank * dim * itemsize bytes), the memory bound
     a streaming implementation can reach.
@@ -302,7 +312,7 @@ def _main(argv=None) -> None:
     p.add_argument("--num-bank", type=int, default=100_000)
     p.add_argument("--dim", type=int, default=1024)
     p.add_argument("--batch-sizes", type=str, default="1,16,64,256")
-    p.add_argument("--chunk-size", type=int, default=8192)
+    p.add_argument("--chunk-size", type=int, default=8192, help="bank rows per streamed chunk; 0: one chunk")
     p.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
     args = p.parse_args(argv)
     if not args.bench:
@@ -311,7 +321,7 @@ def _main(argv=None) -> None:
     print(f"device: {dev.platform} {dev.device_kind}; bank {args.num_bank} x {args.dim} {args.dtype}, "
           f"chunk {args.chunk_size}")
     rows = benchmark(args.num_bank, args.dim, tuple(int(b) for b in args.batch_sizes.split(",")),
-                     args.chunk_size, jnp.dtype(args.dtype))
+                     args.chunk_size or None, jnp.dtype(args.dtype))
     print(f"{'batch':>6} {'ms/batch':>10} {'queries/s':>12} {'bank GB/s':>10}")
     for r in rows:
         print(f"{r['batch']:>6} {r['seconds'] * 1e3:>10.2f} {r['queries_per_s']:>12.1f} {r['bank_gb_per_s']:>10.1f}")

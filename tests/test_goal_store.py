@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from envs import render
-from envs.scene import Primitive, Room, Scene, SceneObject
+from envs.scene import Primitive, Room, Scene, SceneObject, stack_scenes
 from psljax import goal_store as gs
 from psljax import text_queries as tq
-from psljax.clip import bundle_from_torch, encode_image
+from psljax.clip import bundle_from_torch, preprocess
 
 # A one-layer ViT with average pooling: at random init its embeddings still vary with the image
 # (a random ResNet's attention pool gives nearly the same embedding for every view).
@@ -194,13 +194,18 @@ def test_build_house_store_matches_direct_renders(tiny_clip):
     store = gs.build_house_store(scene, goal_xy, gs.make_view_embedder(clip, settings), text, settings, batch_size=16)
     assert store.embeddings.shape == (1, 2, 5, 32) and store.house_seeds.tolist() == [0]
 
-    # Reference: render every candidate view one camera at a time and embed it directly.
+    # Reference: the 18 candidate views of each goal posed by hand, rendered as one batch (the
+    # builder pads its batches of 16 across goals) and embedded by open_clip torch.
     offsets, pitches = settings.candidate_views()
     base = gs.base_yaws(0, 2)
+    packed = stack_scenes([scene])
     for g in range(2):
-        rgb = np.stack([render.render(scene, (*goal_xy[g], settings.camera_height), base[g] + o, p,
-                                      height=32, width=32, hfov_deg=90.0)[0] for o, p in zip(offsets, pitches)])
-        emb = np.asarray(encode_image(clip, clip.params["image"], jnp.asarray(rgb)))
+        pos = np.tile([*goal_xy[g], settings.camera_height], (18, 1)).astype(np.float32)
+        rgb, _ = render.render_batch(packed, np.zeros(18, np.int32), pos, base[g] + offsets, pitches,
+                                     height=32, width=32, hfov_deg=90.0)
+        x = np.asarray(preprocess(rgb, clip.image_size, clip.mean, clip.std))
+        with torch.no_grad():
+            emb = model.encode_image(torch.from_numpy(x.copy()).permute(0, 3, 1, 2)).numpy()
         ent = numpy_entropy(emb, np.asarray(text), settings.temperature)
         order = np.argsort(ent, kind="stable")[:5]
         assert ent.max() - ent.min() > 0.05  # views differ, so the ranking means something

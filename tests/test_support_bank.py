@@ -189,3 +189,19 @@ def test_bindings_text_and_prompts():
     with pytest.raises(ValueError, match="tagger"):
         tq.pos_tag(["a"], tagger="spacy")
     assert tq.tagger_name() in ("nltk", "rules")
+
+
+def test_bank_from_goal_store():
+    from psljax import goal_store as gs
+
+    rng = np.random.default_rng(7)
+    settings = gs.StoreSettings(clip_id="tiny/random-seed0", temperature=100.0, gvs=False)
+    emb = rng.normal(size=(2, 3, 4, 6))
+    emb = (emb / np.linalg.norm(emb, axis=-1, keepdims=True)).astype(np.float16)
+    z = np.zeros((2, 3, 4), np.float32)
+    store = gs.GoalViewStore(embeddings=emb, yaw=z, pitch=z, entropy=z, goal_xy=np.zeros((2, 3, 2), np.float32),
+                             house_seeds=np.arange(2), settings=settings)
+    bank = sb.support_bank_from_store(store, threshold=0.5, capacity=100, dtype=np.float32)
+    joined = sequential_bank(emb.reshape(-1, 6).astype(np.float32), 0.5, 100, np.float32)
+    assert bank.clip_id == "tiny/random-seed0" and int(bank.count) == len(joined)
+    np.testing.assert_allclose(bank.members, emb.reshape(-1, 6)[joined], atol=2e-3)
