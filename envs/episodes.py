@@ -53,7 +53,7 @@ import tqdm
 from envs import geodesic, render
 from envs.config import GOAL_VIEW_HFOV_DEG, GRID_CELL, AgentConfig, TaskConfig
 from envs.geodesic import Grid
-from envs.scene import GOAL_CATEGORIES, Scene, SceneObject, stack_scenes
+from envs.scene import GOAL_CATEGORIES, Scene, SceneObject, generate_house, house_seeds, stack_scenes
 
 TASKS = ("imagenav", "objectnav", "instancenav")
 DATASET_VERSION = 1
@@ -707,6 +707,22 @@ def load_episodes(path: str) -> list[dict]:
     return episodes
 
 
+def dataset_scenes(path: str, eps: list[dict]) -> list[Scene]:
+    """The houses of loaded episodes, in order of first appearance: `scenes/{seed}.json` beside
+    the dataset file when it is there (the exact house the episodes were made in), else
+    `envs.scene.generate_house(seed)`."""
+    folder = os.path.join(os.path.dirname(os.path.abspath(path)), "scenes")
+    scenes = []
+    for seed in dict.fromkeys(ep["scene_id"] for ep in eps):
+        file = os.path.join(folder, f"{seed}.json")
+        if os.path.exists(file):
+            with open(file) as f:
+                scenes.append(Scene.from_json(f.read()))
+        else:
+            scenes.append(generate_house(seed))
+    return scenes
+
+
 # ----------------------------------------------------------------------------------------------
 # Evaluation episodes on device.
 
@@ -820,8 +836,6 @@ def eval_distance(ev: EvalEpisodes, episode_idx, xy):
 
 
 def main(argv=None) -> None:
-    from envs import scene as scene_lib
-
     parser = argparse.ArgumentParser(description="Write an evaluation episode dataset (habitat-style json.gz).")
     parser.add_argument("--task", choices=TASKS, required=True)
     parser.add_argument("--split", choices=("val", "test"), default="val")
@@ -837,7 +851,7 @@ def main(argv=None) -> None:
         parser.error("--num-episodes and --num-houses must be >= 1")
     task = TaskConfig(min_geodesic=args.min_geodesic, max_geodesic=args.max_geodesic)
     out = args.out or os.path.join("data", "datasets", args.task, args.split, f"{args.split}.json.gz")
-    scenes = [scene_lib.generate_house(int(s)) for s in scene_lib.house_seeds(args.split, args.num_houses)]
+    scenes = [generate_house(s) for s in house_seeds(args.split, args.num_houses)]
     dataset = generate_dataset(args.task, scenes, args.num_episodes, args.seed, task, progress=True)
     write_dataset(out, dataset)
     if not args.no_scenes:

@@ -350,6 +350,7 @@ def test_cli_writes_dataset_and_scenes(tmp_path, capsys):
     seed = house_seeds("val", 1)[0]
     assert len(eps) == 5 and {ep["scene_id"] for ep in eps} == {seed}
     assert Scene.from_json((out.parent / "scenes" / f"{seed}.json").read_text()) == generate_house(seed)
+    assert episodes.dataset_scenes(str(out), eps) == [generate_house(seed)]
     assert "wrote 5 imagenav episodes from 1 houses" in capsys.readouterr().out
 
 
@@ -381,3 +382,13 @@ def test_eval_episodes_reject_mismatched_houses(furnished, datasets):
     eps[2] = {**eps[2], "info": {"geodesic_distance": eps[2]["info"]["geodesic_distance"] + 1.0}}
     with pytest.raises(ValueError, match="episode 2: geodesic from the start"):
         episodes.build_eval_episodes(eps, [furnished])
+
+
+def test_dataset_scenes_prefer_the_stored_json(furnished, datasets, tmp_path):
+    data, _ = datasets["objectnav"]
+    path = tmp_path / "val.json.gz"
+    episodes.write_dataset(str(path), data)
+    (tmp_path / "scenes").mkdir()
+    (tmp_path / "scenes" / "7.json").write_text(furnished.to_json())
+    eps = episodes.load_episodes(str(path))
+    assert episodes.dataset_scenes(str(path), eps) == [furnished]
