@@ -548,7 +548,8 @@ _TYPE_WEIGHTS = np.array([4.0, 4.0, 3.5, 3.0, 1.5, 1.5, 1.5, 1.0, 0.5, 0.5])
 def _room_types(rng, rects, hallway: int | None) -> list[str]:
     """Types per rect: bathrooms take the smallest rooms, the living room the largest."""
     main = [i for i in range(len(rects)) if i != hallway]
-    pick = rng.choice(len(_TYPE_POOL), len(main), replace=False, p=_TYPE_WEIGHTS / _TYPE_WEIGHTS.sum())
+    weights = _TYPE_WEIGHTS * [len(main) > 2 or t != "dining room" for t in _TYPE_POOL]  # no 2-room dining
+    pick = rng.choice(len(_TYPE_POOL), len(main), replace=False, p=weights / weights.sum())
     kinds = [_TYPE_POOL[i] for i in pick]
     area = {i: (rects[i][2] - rects[i][0]) * (rects[i][3] - rects[i][1]) for i in main}
     by_area = sorted(main, key=lambda i: area[i])
@@ -1019,8 +1020,8 @@ def generate_house(seed: int, *, split: str | None = None, num_rooms: int | None
     split: if given, must be the split whose SPLIT_SEEDS range holds the seed. num_rooms: 2..8
     (default drawn from 3..6). options: furniture_density in [0, 1] (default 0.5; chance of each
     optional furniture slot), max_primitives (raise ValueError if the house has more).
-    Primitives at the default density (median, 10th-90th percentile over seeds 0-39): 2 rooms 58
-    (45-71), 3 rooms 90 (74-109), 4 rooms 123 (97-143), 5 rooms 143 (112-162), 6 rooms 184
+    Primitives at the default density (median, 10th-90th percentile over seeds 0-39): 2 rooms 56
+    (42-65; 42 (31-48) with furniture_density=0, the small house for fast tests), 3 rooms 90 (74-109), 4 rooms 123 (97-143), 5 rooms 143 (112-162), 6 rooms 184
     (158-211), 8 rooms 244 (221-267); default room count 134 (89-184, max 217 over seeds 0-99).
     About 5 objects per room, windows included. furniture_density=0 keeps only required pieces.
     """

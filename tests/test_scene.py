@@ -381,6 +381,7 @@ def test_same_category_instances_differ_in_attributes():
 def test_primitive_counts_and_density():
     small = [len(S.generate_house(s, num_rooms=2).primitives) for s in range(20)]
     assert np.median(small) < 60
+    assert max(len(S.generate_house(s, num_rooms=2, furniture_density=0.0).primitives) for s in range(20)) < 60
     mid = [len(S.generate_house(s, num_rooms=5).primitives) for s in range(8)]
     assert 90 <= np.median(mid) <= 200
     sparse = S.generate_house(3, furniture_density=0.0)
