@@ -203,14 +203,15 @@ def test_load_clip_from_checkpoint_file(tiny_rn_name, tmp_path):
 
 def test_preprocess_matches_torchvision_resize_and_normalise():
     mean, std = open_clip.OPENAI_DATASET_MEAN, open_clip.OPENAI_DATASET_STD
-    for size, method, mode in [(256, "bicubic", TF.InterpolationMode.BICUBIC), (96, "bicubic", TF.InterpolationMode.BICUBIC),
-                               (160, "bilinear", TF.InterpolationMode.BILINEAR)]:
+    cubic, linear = TF.InterpolationMode.BICUBIC, TF.InterpolationMode.BILINEAR
+    for size, method, mode in [(256, "bicubic", cubic), (96, "bicubic", cubic), (48, "bicubic", cubic),
+                               (160, "bilinear", linear), (40, "bilinear", linear)]:
         images = _images(2, size, seed=size)
         ours = np.asarray(preprocess(jnp.asarray(images), 64, mean, std, method))
         x = TF.resize(torch.from_numpy(images).permute(0, 3, 1, 2), [64, 64], interpolation=mode, antialias=True)
         ref = TF.normalize(x, mean, std).permute(0, 2, 3, 1).numpy()
         assert ours.shape == (2, 64, 64, 3)
-        np.testing.assert_allclose(ours, ref, atol=2e-4, err_msg=f"{size} px {method}")
+        np.testing.assert_allclose(ours, ref, atol=5e-5, err_msg=f"{size} px {method}")
     same = _images(1, 64)
     np.testing.assert_allclose(np.asarray(preprocess(jnp.asarray(same), 64, mean, std)),
                                (same - np.array(mean)) / np.array(std), atol=1e-6)
@@ -241,6 +242,8 @@ def test_bad_inputs_raise_clear_errors():
         encode_image(bundle, p["image"], jnp.zeros((64, 64, 3)))
     with pytest.raises(ValueError, match=r"\(B, H, W, 3\)"):
         encode_image(bundle, p["image"], jnp.zeros((1, 64, 64, 4)))
+    with pytest.raises(ValueError, match="floats in \\[0, 1\\], got uint8"):
+        encode_image(bundle, p["image"], jnp.zeros((1, 64, 64, 3), jnp.uint8))
     with pytest.raises(ValueError, match="square"):
         encode_image(bundle, p["image"], jnp.zeros((1, 48, 64, 3)))
     with pytest.raises(ValueError, match="exceed the context length 16"):

@@ -158,6 +158,8 @@ def preprocess(images: jax.Array, size: int, mean: Sequence[float], std: Sequenc
     """
     if images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"preprocess: images must be (B, H, W, 3) RGB, got shape {images.shape}")
+    if not jnp.issubdtype(images.dtype, jnp.floating):
+        raise ValueError(f"preprocess: images must be floats in [0, 1], got {images.dtype} (divide uint8 frames by 255)")
     if images.shape[1] != images.shape[2]:
         raise ValueError(f"preprocess: frames must be square (H == W), got {images.shape[1]}x{images.shape[2]}")
     if interpolation not in _RESIZE_METHODS:
