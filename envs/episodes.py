@@ -6,7 +6,9 @@ sampling over well-clear cells of the house's main connected floor) and their di
 `sample_imagenav_episode` draws (start, yaw, goal, geodesic) inside jit.
 
 Evaluation. `generate_dataset` writes habitat-style episodes for held-out houses (`python -m
-envs.episodes --task objectnav --split val ...`); `load_episodes` reads and validates them.
+envs.episodes --task objectnav --split val ...`); `load_episodes` reads and validates them,
+`dataset_scenes` returns their houses, and `build_eval_episodes` turns them into device arrays
+(`EvalEpisodes`: starts, goal cameras, distance fields for `eval_distance` inside jit).
 Departures from habitat, kept everywhere:
   * frame: our world is z-up, so positions are [x, y, z] with z the height above the floor (0 for
     agent and viewpoint positions) and rotations are quaternions [x, y, z, w] about +z
@@ -18,8 +20,8 @@ Departures from habitat, kept everywhere:
     footprint rectangle (distance from its edge, `geodesic.object_footprint` with all primitives),
     from which the object is seen (`visible_fraction` > 0: a camera at the agent's camera height
     aimed at the object shows at least one of its pixels; the renderer's ray caster decides
-    occlusion). A 0.1 m lattice keeps every
-    point of the region within 0.071 m of a viewpoint, inside the 0.1 m success radius.
+    occlusion). A 0.1 m lattice keeps every point of the region within 0.071 m of a viewpoint,
+    inside the 0.1 m success radius.
   * InstanceNav is one file for both goal kinds: every episode has the image-goal camera
     (`goal_camera`: position, yaw, pitch, hfov_deg; rendered at eval time) and the text goal
     (`attribute_data`); instances whose description fits another same-category instance of the
