@@ -1,4 +1,12 @@
-"""CLIP in Flax, converted from open_clip: towers, weight conversion, loading, encoders."""
+"""CLIP in Flax, converted from open_clip: towers, weight conversion, loading, encoders.
+
+    clip = load_clip("RN50", "openai")            # or pretrained=None (random, seeded), or a file
+    embed = jax.jit(lambda p, rgb: encode_image(clip, p, rgb))
+    z = embed(clip.params["image"], frames)       # frames (B, H, W, 3) in [0, 1] -> (B, 1024)
+    t = encode_text(clip, clip.params["text"], tokenize(["a chair"], clip))
+
+Embeddings are not L2-normalised; exp(clip.params["logit_scale"]) is CLIP's softmax scale.
+"""
 from psljax.clip.convert import build_towers, clip_config, convert_state_dict
 from psljax.clip.load import (CLIP_LOADERS, CLIPBundle, bundle_from_torch, encode_image, encode_text, load_clip,
                               preprocess, register_clip_loader, tokenize)
