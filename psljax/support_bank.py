@@ -75,18 +75,20 @@ def _l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
     return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
 
 
-@jax.jit
-def _add_chunk(bank: SupportBank, candidates: jax.Array, valid: jax.Array) -> SupportBank:
-    """Offer (M, D) candidates to the bank in order; `valid` (M,) marks real rows (not padding).
+@functools.partial(jax.jit, static_argnames=("active",))
+def _add_chunk(bank: SupportBank, candidates: jax.Array, valid: jax.Array, active: int) -> SupportBank:
+    """Offer (M, D) candidates to the bank in order; `valid` (M,) marks real rows (not padding);
+    `active` (static) >= count bounds the rows compared against, so the cost follows the fill.
 
-    Against the current members one (M, N_cap) matmul suffices; conflicts inside the chunk are then
-    resolved in candidate order by a scan over the (M, M) similarity matrix, so the result equals
-    offering the candidates one at a time.
+    Against the current members one (M, active) matmul suffices; conflicts inside the chunk are
+    then resolved in candidate order by a scan over the (M, M) similarity matrix, so the result
+    equals offering the candidates one at a time.
     """
     cand = _l2_normalize(candidates).astype(bank.embeddings.dtype)
     c32 = cand.astype(jnp.float32)
-    to_bank = jnp.einsum("md,nd->mn", cand, bank.embeddings, preferred_element_type=jnp.float32)
-    far_from_bank = jnp.all(jnp.where(bank.mask[None, :], to_bank, -jnp.inf) < bank.threshold, axis=1)
+    to_bank = jnp.einsum("md,nd->mn", cand, bank.embeddings[:active], preferred_element_type=jnp.float32)
+    member = bank.mask[None, :active]
+    far_from_bank = jnp.all(jnp.where(member, to_bank, -jnp.inf) < bank.threshold, axis=1)
     within = c32 @ c32.T
     room = bank.capacity - bank.count
 
@@ -104,6 +106,12 @@ def _add_chunk(bank: SupportBank, candidates: jax.Array, valid: jax.Array) -> Su
         mask=bank.mask.at[slot].set(True, mode="drop"),
         count=bank.count + n_added,
     )
+
+
+def _active_rows(count: int, capacity: int) -> int:
+    """Rows to compare against: the next power of two >= count (at least 1024), at most capacity,
+    so a growing bank compiles about log2(capacity / 1024) variants."""
+    return min(capacity, max(1024, 1 << max(count - 1, 0).bit_length()))
 
 
 def add_to_bank(bank: SupportBank, candidates, chunk_size: int = 1024) -> SupportBank:
@@ -128,7 +136,8 @@ def add_to_bank(bank: SupportBank, candidates, chunk_size: int = 1024) -> Suppor
     padded[:n] = candidates
     valid = np.arange(padded.shape[0]) < n
     for start in range(0, n, m):
-        bank = _add_chunk(bank, padded[start:start + m], valid[start:start + m])
+        active = _active_rows(int(bank.count), bank.capacity)
+        bank = _add_chunk(bank, padded[start:start + m], valid[start:start + m], active=active)
     return bank
 
 

@@ -11,11 +11,11 @@ from psljax import support_bank as sb
 def sequential_bank(x: np.ndarray, threshold: float, capacity: int, dtype) -> list[int]:
     """The paper's rule offered one candidate at a time: join iff cos < lambda to every member.
     Returns the indices of the candidates that joined."""
-    members, joined = [], []
+    members, joined = np.zeros((0, x.shape[1])), []
     for i, v in enumerate(x):
         v = (v / np.linalg.norm(v)).astype(dtype).astype(np.float64)
-        if len(members) < capacity and all(float(v @ m) < threshold for m in members):
-            members.append(v)
+        if len(joined) < capacity and np.all(members @ v < threshold):
+            members = np.vstack([members, v])
             joined.append(i)
     return joined
 
@@ -42,6 +42,17 @@ def test_dedup_matches_sequential_loop(capacity, chunk, dtype):
     assert not np.any(np.asarray(bank.embeddings[len(joined):], np.float32))
     off = got @ got.T - 2 * np.eye(len(got))
     assert off.max() < 0.8
+
+
+def test_dedup_past_the_first_compare_block():
+    """More than 1024 members: the rows compared against grow (1024 -> 2048) between chunks."""
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=(1400, 32)).astype(np.float32)
+    x = np.concatenate([x, x[rng.integers(0, 1400, 300)] + 0.05 * rng.normal(size=(300, 32))]).astype(np.float32)
+    joined = sequential_bank(x, 0.8, 5000, np.float32)
+    bank = sb.build_support_bank(x, capacity=5000, dtype=np.float32, chunk_size=256)
+    assert 1024 < len(joined) < len(x) and int(bank.count) == len(joined)
+    np.testing.assert_allclose(bank.members, x[joined] / np.linalg.norm(x[joined], axis=1, keepdims=True), atol=1e-6)
 
 
 def test_adding_in_two_calls_equals_one():
