@@ -29,7 +29,7 @@ import json
 import math
 import os
 import zipfile
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp

@@ -103,9 +103,11 @@ def test_semantic_expansion_float16_bank_and_doc_example():
     bank = rng.normal(size=(64, 32))
     bank /= np.linalg.norm(bank, axis=1, keepdims=True)
     q = rng.normal(size=(5, 32))
-    got = sb.semantic_expansion(jnp.asarray(q, jnp.float32), jnp.asarray(bank, jnp.float16), 100.0,
-                                chunk_size=24)
-    np.testing.assert_allclose(got, numpy_expansion(q, bank, 100.0, np.ones(64, bool)), atol=2e-2)
+    bank16 = bank.astype(np.float16)
+    got = sb.semantic_expansion(jnp.asarray(q, jnp.float32), jnp.asarray(bank16), 100.0, chunk_size=24)
+    # f16 matmul inputs with f32 accumulation: within 5e-4 of float64 on the same stored values
+    np.testing.assert_allclose(got, numpy_expansion(q, bank16.astype(np.float64), 100.0, np.ones(64, bool)),
+                               atol=5e-4)
     assert doctest.testmod(sb).failed == 0
 
 
@@ -187,6 +189,10 @@ from psljax import text_queries as tq  # noqa: E402
 ])
 def test_rule_parser_bindings(text, want):
     assert tq.attribute_bindings(text, tagger="rules") == want
+
+
+def test_text_queries_doc_example():
+    assert doctest.testmod(tq).failed == 0
 
 
 def test_bindings_text_and_prompts():
