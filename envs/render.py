@@ -103,6 +103,37 @@ def _safe_inv(x):
     return 1.0 / jnp.where(jnp.abs(x) < 1e-12, jnp.where(x < 0, -1e-12, 1e-12), x)
 
 
+def _local_xy(pf: dict, dx, dy):
+    """World ray directions (x, y) turned into the primitives' yawed frames."""
+    return pf["cs"] * dx + pf["sn"] * dy, -pf["sn"] * dx + pf["cs"] * dy
+
+
+def _slabs(pf: dict, lx, ly, dz):
+    """Entry crossings lo (x, y, z) of the slabs |x| <= hx, |y| <= hy, |z| <= ez in local frames,
+    the box interval (t_in, t_out) they bound, and the z slab (lo_z, hi_z) alone."""
+    def slab(o, e, direction):
+        inv = _safe_inv(direction)
+        t1, t2 = (-e - o) * inv, (e - o) * inv
+        return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+
+    (lo_x, hi_x), (lo_y, hi_y), (lo_z, hi_z) = (
+        slab(pf["ox"], pf["hx"], lx), slab(pf["oy"], pf["hy"], ly), slab(pf["oz"], pf["ez"], dz))
+    t_in = jnp.maximum(jnp.maximum(lo_x, lo_y), lo_z)
+    t_out = jnp.minimum(jnp.minimum(hi_x, hi_y), hi_z)
+    return (lo_x, lo_y, lo_z), (t_in, t_out), (lo_z, hi_z)
+
+
+def _box_entry(pf: dict, dx, dy, dz):
+    """Entry t (inf: a miss, the camera inside, or not a box) and entry face id (axis * 2 + [the
+    ray runs towards +axis]) of rays against the boxes of `pf`."""
+    lx, ly = _local_xy(pf, dx, dy)
+    (lo_x, lo_y, lo_z), (t_in, t_out), _ = _slabs(pf, lx, ly, dz)
+    axis = jnp.where(lo_x >= jnp.maximum(lo_y, lo_z), 0, jnp.where(lo_y >= lo_z, 1, 2))
+    towards = jnp.where(axis == 0, lx > 0, jnp.where(axis == 1, ly > 0, dz > 0))
+    ok = (pf["kind"] == BOX) & (t_in <= t_out) & (t_in > T_MIN)
+    return jnp.where(ok, t_in, jnp.inf), axis * 2 + towards
+
+
 def _ray_prim_t(pf: dict, dx, dy, dz, max_depth):
     """Hit parameter t of rays (world directions dx, dy, dz) against primitives `pf` (from
     `_prim_frame`, arrays broadcast against the rays); +inf where there is no hit in
@@ -112,19 +143,8 @@ def _ray_prim_t(pf: dict, dx, dy, dz, max_depth):
     """
     inf = jnp.float32(jnp.inf)
     ox, oy, oz = pf["ox"], pf["oy"], pf["oz"]
-    lx = pf["cs"] * dx + pf["sn"] * dy
-    ly = -pf["sn"] * dx + pf["cs"] * dy
-    inv_z = _safe_inv(dz)
-
-    def slab(o, e, inv):
-        t1, t2 = (-e - o) * inv, (e - o) * inv
-        return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
-
-    lo_z, hi_z = slab(oz, pf["ez"], inv_z)
-    lo_x, hi_x = slab(ox, pf["hx"], _safe_inv(lx))
-    lo_y, hi_y = slab(oy, pf["hy"], _safe_inv(ly))
-    box_in = jnp.maximum(jnp.maximum(lo_x, lo_y), lo_z)
-    box_out = jnp.minimum(jnp.minimum(hi_x, hi_y), hi_z)
+    lx, ly = _local_xy(pf, dx, dy)
+    _, (box_in, box_out), (lo_z, hi_z) = _slabs(pf, lx, ly, dz)
 
     # Rotation-invariant xy quantities of the round kinds (a, A are per ray only).
     r = pf["r"]
@@ -158,10 +178,23 @@ def _ray_prim_t(pf: dict, dx, dy, dz, max_depth):
     return jnp.where(hit, t, inf)
 
 
+def _hit_key(t, index, bits: int):
+    """int32 key of hits t >= 0 (inf = none) at primitive `index`: the float bits of t, which order
+    like t as integers, with the low `bits` mantissa bits replaced by the index. One integer min
+    then gives the nearest hit and its primitive together (ties within a relative 2^(bits - 23)
+    go to the lower index); the winner's exact t is recomputed by `_winner_t`."""
+    return (jax.lax.bitcast_convert_type(t, jnp.int32) & ~((1 << bits) - 1)) | index
+
+
+def _key_bits(p: int) -> int:
+    return max(int(p).bit_length(), 1)            # indices 0..p (p = the culling's "none")
+
+
 def _nearest_brute(pf, d, max_depth):
-    """Nearest primitive hit of rays d (N, 3) against all P primitives: (t (N,), index (N,))."""
+    """Nearest-hit key (N,) of rays d (N, 3) against all P primitives."""
+    p = pf["kind"].shape[0]
     t = _ray_prim_t(jax.tree.map(lambda x: x[None, :], pf), d[:, 0:1], d[:, 1:2], d[:, 2:3], max_depth)
-    return t.min(-1), jnp.argmin(t, -1).astype(jnp.int32)
+    return _hit_key(t, jnp.arange(p, dtype=jnp.int32), _key_bits(p)).min(-1)
 
 
 def _nearest_scan(pf, d, max_depth, chunk: int):
@@ -171,33 +204,40 @@ def _nearest_scan(pf, d, max_depth, chunk: int):
     pad = n_chunks * chunk - p
     padded = {k: jnp.pad(v, (0, pad), constant_values=-1 if k == "kind" else 0) for k, v in pf.items()}
     chunks = jax.tree.map(lambda x: x.reshape(n_chunks, 1, chunk), padded)
+    index = jnp.arange(n_chunks * chunk, dtype=jnp.int32).reshape(n_chunks, 1, chunk)
     dx, dy, dz = d[:, 0:1], d[:, 1:2], d[:, 2:3]
 
-    def body(carry, xs):
-        best_t, best_i = carry
-        pc, start = xs
-        t = _ray_prim_t(pc, dx, dy, dz, max_depth)
-        tc, ic = t.min(-1), jnp.argmin(t, -1).astype(jnp.int32) + start
-        better = tc < best_t
-        return (jnp.where(better, tc, best_t), jnp.where(better, ic, best_i)), None
+    def body(best, xs):
+        pc, ic = xs
+        key = _hit_key(_ray_prim_t(pc, dx, dy, dz, max_depth), ic, _key_bits(p)).min(-1)
+        return jnp.minimum(best, key), None
 
-    n = d.shape[0]
-    init = (jnp.full((n,), jnp.inf, jnp.float32), jnp.zeros((n,), jnp.int32))
-    starts = jnp.arange(n_chunks, dtype=jnp.int32) * chunk
-    (t, i), _ = jax.lax.scan(body, init, (chunks, starts))
-    return t, i
+    init = jnp.full((d.shape[0],), jnp.iinfo(jnp.int32).max, jnp.int32)
+    return jax.lax.scan(body, init, (chunks, index))[0]
+
+
+def _winner_t(pf, d, key, max_depth):
+    """Primitive index (...,) and exact hit t (...,) (inf = none) of rays d (..., 3) from their key."""
+    p = pf["kind"].shape[0]
+    idx = key & ((1 << _key_bits(p)) - 1)
+    found = jax.lax.bitcast_convert_type(key & ~((1 << _key_bits(p)) - 1), jnp.float32) < jnp.inf
+    idx = jnp.where(found, idx, 0)
+    t = _ray_prim_t(jax.tree.map(lambda x: x[idx], pf), d[..., 0], d[..., 1], d[..., 2], max_depth)
+    return idx, jnp.where(found, t, jnp.inf)
 
 
 def _tile_shape(height: int, width: int, tile: int) -> tuple[int, int]:
     return math.gcd(height, tile), math.gcd(width, tile)
 
 
-def _tile_candidates(packed: PackedScene, origin, yaw, pitch, *, height, width, hfov_deg, max_depth,
-                     tile, k):
-    """Frustum cull of one camera: candidate primitive indices (T, k) per image tile (P = none)
-    and the number of primitives that survived in each tile (T,). Tiles are th x tw pixels,
-    row-major. A primitive survives a tile if its oriented bounding box is not entirely outside
-    one of the tile's four side planes or beyond the far plane z-depth = max_depth."""
+def _tile_survivors(packed: PackedScene, pf: dict, origin, yaw, pitch, *, height, width, hfov_deg, max_depth,
+                     tile):
+    """Frustum and occlusion cull of one camera: mask (T, P) of the primitives that may be seen
+    in each image tile (th x tw pixels, tiles row-major). A primitive survives a tile if its oriented bounding box is not entirely
+    outside one of the tile's four side planes, and its nearest z-depth is not beyond the tile's
+    occlusion depth: max_depth, or, if the tile's four corner rays all enter the same face of one
+    box (or all meet the floor, or all the ceiling), the farthest of those four hits; every ray of
+    the tile crosses that convex face within the corners' hull, so nothing farther is visible."""
     th, tw = _tile_shape(height, width, tile)
     f, r, up = camera_basis(yaw, pitch)
     tx = math.tan(math.radians(hfov_deg) / 2)
@@ -227,11 +267,21 @@ def _tile_candidates(packed: PackedScene, origin, yaw, pitch, *, height, width, 
     col_ok = (support(n_left) >= -margin) & (support(n_right) >= -margin)     # (Wt, P)
     row_ok = (support(n_bottom) >= -margin) & (support(n_top) >= -margin)     # (Ht, P)
     near_f = -support(-f)                                                     # min f . (x - o), (P,)
-    ok = (kind >= 0) & (near_f <= max_depth + margin)
-    mask = (row_ok[:, None, :] & col_ok[None, :, :] & ok).reshape(-1, kind.shape[0])   # (T, P)
-    p = kind.shape[0]
-    cand = jax.vmap(lambda m: jnp.nonzero(m, size=k, fill_value=p)[0])(mask).astype(jnp.int32)
-    return cand, mask.sum(-1)
+
+    d_corner = f + u_edges[None, :, None] * r + v_edges[:, None, None] * up    # (Ht + 1, Wt + 1, 3)
+    t_box, face = _box_entry(jax.tree.map(lambda x: x[None, None], pf), d_corner[..., 0:1],
+                             d_corner[..., 1:2], d_corner[..., 2:3])           # (Ht + 1, Wt + 1, P)
+
+    def corners(x):                                                           # (4, Ht, Wt, ...)
+        return jnp.stack([x[:-1, :-1], x[:-1, 1:], x[1:, :-1], x[1:, 1:]])
+
+    same_face = (corners(face) == face[None, :-1, :-1]).all(0)
+    z_box = jnp.where(same_face, corners(t_box).max(0), jnp.inf).min(-1)      # (Ht, Wt)
+    t_floor, t_ceil = _planes(origin, d_corner, packed.ceiling_height, max_depth)
+    z_occ = jnp.minimum(jnp.minimum(z_box, corners(t_floor).max(0)), corners(t_ceil).max(0))
+    z_occ = jnp.minimum(z_occ, max_depth).reshape(-1)                         # (T,)
+    ok = (kind >= 0)[None] & (near_f[None] <= z_occ[:, None] * (1 + 1e-5) + margin)
+    return (row_ok[:, None, :] & col_ok[None, :, :]).reshape(-1, kind.shape[0]) & ok
 
 
 def _tiled(x, th: int, tw: int):
@@ -248,16 +298,43 @@ def _untiled(x, height: int, width: int, th: int, tw: int):
     return jnp.swapaxes(x, 1, 2).reshape(height, width, *x.shape[4:])
 
 
-def _nearest_culled(pf, d_img, cand, *, max_depth, th, tw):
-    """Nearest hit of the image rays d_img (H, W, 3) against each tile's candidates (T, K)."""
-    height, width = d_img.shape[:2]
-    d = _tiled(d_img, th, tw)                                                     # (T, n, 3)
-    sentinel = {k: jnp.concatenate([v, jnp.full((1,), -1 if k == "kind" else 0, v.dtype)]) for k, v in pf.items()}
-    pc = jax.tree.map(lambda x: x[cand][:, None, :], sentinel)                    # (T, 1, K)
-    t = _ray_prim_t(pc, d[..., 0:1], d[..., 1:2], d[..., 2:3], max_depth)         # (T, n, K)
-    j = jnp.argmin(t, -1)
-    idx = jnp.take_along_axis(cand, j, -1)
-    return _untiled(t.min(-1), height, width, th, tw), _untiled(idx, height, width, th, tw)
+def _nearest_worklist(pf, yaw, pitch, mask, *, height, width, hfov_deg, max_depth, th, tw, k, budget):
+    """Nearest-hit keys (B, H, W) of the B cameras (yaw, pitch (B,)) against each tile's survivors
+    `mask` (B, T, P), and whether the work budget overflowed (then the keys are incomplete).
+
+    Work is balanced over the whole batch: each tile's survivors are cut into chunks of k, all
+    chunks of all tiles form one list of static length W = budget * B * T, and a chunk tests its
+    tile's th * tw rays (made on the fly from the camera basis) against its k primitives; keys
+    meet in their pixels by a scatter-min. Cost ~ the batch's total number of survivors.
+    """
+    b, t, p = mask.shape
+    n_work = max(int(budget * b * t), 1)
+    count = mask.sum(-1).reshape(-1).astype(jnp.int32)                       # (B*T,)
+    chunks = (count + k - 1) // k
+    chunk_end = jnp.cumsum(chunks)
+    chunk_start, cand_start = chunk_end - chunks, jnp.cumsum(count) - count
+    tile_ids = jnp.arange(b * t, dtype=jnp.int32)
+    tile_of = jax.lax.cummax(jnp.zeros((n_work,), jnp.int32).at[chunk_start].max(tile_ids, mode="drop"))
+    rank = (jnp.arange(n_work, dtype=jnp.int32) - chunk_start[tile_of])[:, None] * k + jnp.arange(k)
+    valid = rank < count[tile_of][:, None]                                   # (W, k)
+    flat = jnp.nonzero(mask.reshape(-1), size=n_work * k, fill_value=0)[0].astype(jnp.int32)
+    entry = flat[jnp.minimum(cand_start[tile_of][:, None] + rank, n_work * k - 1)]
+    prim, cam = entry % p, tile_of // t
+    pc = jax.tree.map(lambda x: x[cam[:, None], prim][:, None, :], pf)       # (W, 1, k)
+    pc["kind"] = jnp.where(valid[:, None, :], pc["kind"], -1)
+
+    u, v = pixel_uv(height, width, hfov_deg)
+    u_tile = _tiled(jnp.broadcast_to(u[None, :], (height, width)), th, tw)   # (T, n)
+    v_tile = _tiled(jnp.broadcast_to(v[:, None], (height, width)), th, tw)
+    uw, vw = u_tile[tile_of % t], v_tile[tile_of % t]                        # (W, n)
+    f, r, up = camera_basis(yaw[cam], pitch[cam])                            # (W, 3)
+    dx, dy, dz = ((f[:, i:i + 1] + uw * r[:, i:i + 1] + vw * up[:, i:i + 1])[..., None] for i in range(3))
+    hit = _ray_prim_t(pc, dx, dy, dz, max_depth)                             # (W, n, k)
+    key = _hit_key(hit, prim[:, None, :], _key_bits(p)).min(-1)
+    pixels = jnp.full((b * t, th * tw), jnp.iinfo(jnp.int32).max, jnp.int32).at[tile_of].min(key)
+    pixels = jax.vmap(functools.partial(_untiled, height=height, width=width, th=th, tw=tw))(
+        pixels.reshape(b, t, th * tw))
+    return pixels, chunk_end[-1] > n_work
 
 
 def _planes(origin, d, ceiling_height, max_depth):
@@ -396,7 +473,7 @@ def _check_packed(packed: PackedScene, batched: bool) -> None:
             raise ValueError(f"render: PackedScene.{name} has shape {shape}, inconsistent with kind {kind}")
 
 
-def _check_camera(height, width, hfov_deg, max_depth, method, tile, k, chunk) -> None:
+def _check_camera(height, width, hfov_deg, max_depth, method, tile, k, chunk, budget) -> None:
     for name, v in (("height", height), ("width", width), ("tile", tile), ("k", k), ("chunk", chunk)):
         if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
             raise ValueError(f"render: {name} = {v!r}, expected a positive integer")
@@ -406,6 +483,8 @@ def _check_camera(height, width, hfov_deg, max_depth, method, tile, k, chunk) ->
         raise ValueError(f"render: max_depth = {max_depth!r}, expected > 0")
     if method not in METHODS:
         raise ValueError(f"render: method = {method!r}, expected one of {METHODS}")
+    if not float(budget) > 0:
+        raise ValueError(f"render: budget = {budget!r}, expected > 0")
 
 
 def _check_pose(position, yaw, pitch, batch: tuple[int, ...]) -> None:
@@ -414,7 +493,8 @@ def _check_pose(position, yaw, pitch, batch: tuple[int, ...]) -> None:
             raise ValueError(f"render: {name} has shape {np.shape(v)}, expected {want}")
 
 
-def _cast_batch(packed, position, yaw, pitch, *, height, width, hfov_deg, max_depth, method, tile, k, chunk):
+def _cast_batch(packed, position, yaw, pitch, *, height, width, hfov_deg, max_depth, method, tile, k, chunk,
+                budget):
     """Depth pass for B cameras, each with its own (already gathered) scene, leading axis B.
     Returns prim t (B, H, W), prim index (B, H, W), floor t, ceiling t, ray dirs (B, H, W, 3)."""
     d = jax.vmap(functools.partial(pixel_rays, height=height, width=width, hfov_deg=hfov_deg))(yaw, pitch)
@@ -423,21 +503,19 @@ def _cast_batch(packed, position, yaw, pitch, *, height, width, hfov_deg, max_de
     def brute(_):
         fn = (lambda q, dd: _nearest_brute(q, dd, max_depth)) if method != "scan" else \
             (lambda q, dd: _nearest_scan(q, dd, max_depth, chunk))
-        t, i = jax.vmap(fn)(pf, d.reshape(d.shape[0], -1, 3))
-        return t.reshape(d.shape[:3]), i.reshape(d.shape[:3])
+        return jax.vmap(fn)(pf, d.reshape(d.shape[0], -1, 3)).reshape(d.shape[:3])
 
     if method == "cull":
         th, tw = _tile_shape(height, width, tile)
-        cull = functools.partial(_tile_candidates, height=height, width=width, hfov_deg=hfov_deg,
-                                 max_depth=max_depth, tile=tile, k=k)
-        cand, count = jax.vmap(cull)(packed, position, yaw, pitch)
-
-        def culled(_):
-            return jax.vmap(functools.partial(_nearest_culled, max_depth=max_depth, th=th, tw=tw))(pf, d, cand)
-
-        t, idx = jax.lax.cond(jnp.any(count > k), brute, culled, None)
+        survivors = functools.partial(_tile_survivors, height=height, width=width, hfov_deg=hfov_deg,
+                                      max_depth=max_depth, tile=tile)
+        mask = jax.vmap(survivors)(packed, pf, position, yaw, pitch)
+        key, overflow = _nearest_worklist(pf, yaw, pitch, mask, height=height, width=width, hfov_deg=hfov_deg,
+                                          max_depth=max_depth, th=th, tw=tw, k=k, budget=budget)
+        key = jax.lax.cond(overflow, brute, lambda _: key, None)
     else:
-        t, idx = brute(None)
+        key = brute(None)
+    idx, t = jax.vmap(_winner_t, (0, 0, 0, None))(pf, d, key, max_depth)
     t_floor, t_ceil = jax.vmap(_planes, (0, 0, 0, None))(position, d, packed.ceiling_height, max_depth)
     return t, idx, t_floor, t_ceil, d
 
@@ -452,7 +530,7 @@ def _outputs(packed, position, t, idx, t_floor, t_ceil, d, max_depth, shade: boo
     return out + (prim_id,) if return_ids else out
 
 
-_STATIC = ("height", "width", "hfov_deg", "max_depth", "method", "tile", "k", "chunk", "return_ids")
+_STATIC = ("height", "width", "hfov_deg", "max_depth", "method", "tile", "k", "chunk", "budget", "return_ids")
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC + ("shade",))
@@ -463,36 +541,43 @@ def _render_batch_jit(packed, scene_idx, position, yaw, pitch, *, shade, return_
     return _outputs(scenes, position, t, idx, t_floor, t_ceil, d, max_depth, shade, return_ids)
 
 
+def _run(packed, scene_idx, position, yaw, pitch, *, shade, return_ids, height, width, hfov_deg, max_depth,
+         method, tile, k, chunk, budget):
+    _check_packed(packed, batched=True)
+    _check_camera(height, width, hfov_deg, max_depth, method, tile, k, chunk, budget)
+    _check_pose(position, yaw, pitch, np.shape(scene_idx))
+    return _render_batch_jit(packed, scene_idx, position, yaw, pitch, height=int(height), width=int(width),
+                             hfov_deg=float(hfov_deg), max_depth=float(max_depth), method=method, tile=int(tile),
+                             k=int(k), chunk=int(chunk), budget=float(budget), shade=shade, return_ids=return_ids)
+
+
 def render_batch(packed: PackedScene, scene_idx, position, yaw, pitch, *, height: int, width: int,
                  hfov_deg: float, max_depth: float = 10.0, return_ids: bool = False, method: str = "cull",
-                 tile: int = 8, k: int = 32, chunk: int = 32):
+                 tile: int = 8, k: int = 8, chunk: int = 32, budget: float = 2.0):
     """Render B cameras in S stacked scenes (`envs.scene.stack_scenes`, leading axis S).
 
     scene_idx (B,) int: which scene each camera sees; position (B, 3) camera centres (m);
     yaw, pitch (B,) radians. Returns rgb (B, H, W, 3) float32 in [0, 1] and depth (B, H, W) float32
     z-depth (m, max_depth where nothing is hit within it), plus prim_id (B, H, W) int32 (index of
-    the visible primitive, -1 for floor, ceiling and misses) when return_ids. `method`, `tile`, `k`
-    and `chunk` choose the depth-pass strategy (module docstring); all give the same images.
-    Jitted; image size, fov, max_depth and strategy are static.
+    the visible primitive, -1 for floor, ceiling and misses) when return_ids.
+    Depth-pass strategy (module docstring; all give the same images): method "cull" with tile
+    (pixels; gcd with H and W is used), k (primitives per work chunk) and budget (work chunks per
+    tile on average over the batch; more would overflow to "brute"); "scan" with chunk; "brute".
+    Jitted; image size, fov, max_depth and strategy are static. Under an outer vmap the culling's
+    overflow test becomes a select that runs both paths: batch through B instead.
     """
-    _check_packed(packed, batched=True)
-    _check_camera(height, width, hfov_deg, max_depth, method, tile, k, chunk)
-    _check_pose(position, yaw, pitch, np.shape(scene_idx))
-    return _render_batch_jit(packed, scene_idx, position, yaw, pitch, height=height, width=width,
-                             hfov_deg=float(hfov_deg), max_depth=float(max_depth), method=method, tile=tile,
-                             k=k, chunk=chunk, shade=True, return_ids=return_ids)
+    return _run(packed, scene_idx, position, yaw, pitch, shade=True, return_ids=return_ids, height=height,
+                width=width, hfov_deg=hfov_deg, max_depth=max_depth, method=method, tile=tile, k=k, chunk=chunk,
+                budget=budget)
 
 
 def render_depth_batch(packed: PackedScene, scene_idx, position, yaw, pitch, *, height: int, width: int,
                        hfov_deg: float, max_depth: float = 10.0, return_ids: bool = False,
-                       method: str = "cull", tile: int = 8, k: int = 32, chunk: int = 32):
+                       method: str = "cull", tile: int = 8, k: int = 8, chunk: int = 32, budget: float = 2.0):
     """As `render_batch` without shading: depth (B, H, W) [, prim_id (B, H, W)]."""
-    _check_packed(packed, batched=True)
-    _check_camera(height, width, hfov_deg, max_depth, method, tile, k, chunk)
-    _check_pose(position, yaw, pitch, np.shape(scene_idx))
-    out = _render_batch_jit(packed, scene_idx, position, yaw, pitch, height=height, width=width,
-                            hfov_deg=float(hfov_deg), max_depth=float(max_depth), method=method, tile=tile,
-                            k=k, chunk=chunk, shade=False, return_ids=return_ids)
+    out = _run(packed, scene_idx, position, yaw, pitch, shade=False, return_ids=return_ids, height=height,
+               width=width, hfov_deg=hfov_deg, max_depth=max_depth, method=method, tile=tile, k=k, chunk=chunk,
+               budget=budget)
     return out if return_ids else out[0]
 
 
@@ -508,7 +593,7 @@ def render(scene: Scene | PackedScene, position, yaw, pitch, *, height: int, wid
     (max_depth where nothing is hit within max_depth), and prim_id (H, W) int32 when return_ids.
 
     scene: a Scene (packed on the fly) or one PackedScene; position (3,) camera centre; yaw, pitch
-    scalars in radians. `strategy` passes method / tile / k / chunk to `render_batch`.
+    scalars in radians. `strategy` passes method / tile / k / chunk / budget to `render_batch`.
     """
     _check_pose(position, yaw, pitch, ())
     out = render_batch(_as_batch_of_one(scene), jnp.zeros((1,), jnp.int32), jnp.asarray(position)[None],
@@ -534,3 +619,93 @@ def save_png(path: str, rgb) -> None:
     import imageio.v3 as iio
 
     iio.imwrite(path, (np.clip(np.asarray(rgb), 0, 1) * 255 + 0.5).astype(np.uint8))
+
+
+# ----------------------------------------------------------------------------------------------
+# Benchmark: python -m envs.render --bench [--num-envs 64 256] [--size 32 64] [--methods ...]
+
+def _bench_cameras(scenes: list[Scene], num_envs: int, seed: int = 0):
+    """num_envs cameras at 0.88 m, spread over the houses' rooms, random yaw, pitch in +-30 deg."""
+    rng = np.random.default_rng(seed)
+    idx = np.arange(num_envs, dtype=np.int32) % len(scenes)
+    pos = np.zeros((num_envs, 3), np.float32)
+    for b, s in enumerate(idx):
+        x0, y0, x1, y1 = scenes[s].rooms[rng.integers(len(scenes[s].rooms))].rect
+        pos[b] = rng.uniform(x0 + 0.3, x1 - 0.3), rng.uniform(y0 + 0.3, y1 - 0.3), 0.88
+    yaw = rng.uniform(-np.pi, np.pi, num_envs).astype(np.float32)
+    pitch = np.radians(rng.uniform(-30, 30, num_envs)).astype(np.float32)
+    return idx, pos, yaw, pitch
+
+
+def bench(num_envs=(64,), sizes=(32, 64), methods=METHODS, depth_only=(False, True), num_houses: int = 4,
+          repeats: int = 5, hfov_deg: float = 79.0, k: int = 8, tile: int = 8, chunk: int = 32, budget: float = 2.0,
+          seed: int = 0):
+    """Time render_batch / render_depth_batch on generated houses; prints one row per setting and
+    returns the rows (dicts: method, shade, B, size, P, compile_s, frames_per_s, rays_per_s)."""
+    from envs.scene import generate_house, stack_scenes
+
+    scenes = [generate_house(seed + i) for i in range(num_houses)]
+    packed = jax.device_put(stack_scenes(scenes))
+    p = int(np.shape(packed.kind)[1])
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); {num_houses} houses, P = {p} "
+          f"(mean {np.mean([len(s.primitives) for s in scenes]):.0f} real); k = {k}, tile = {tile}, "
+          f"budget = {budget}, chunk = {chunk}")
+    print(f"{'method':>6} {'out':>5} {'B':>6} {'size':>5} {'compile s':>9} {'ms/batch':>9} {'frames/s':>11} {'Mrays/s':>9}")
+    rows = []
+    for b in num_envs:
+        cams = jax.device_put(_bench_cameras(scenes, b, seed))
+        for size in sizes:
+            for method in methods:
+                for d_only in depth_only:
+                    fn = functools.partial(render_depth_batch if d_only else render_batch, height=size,
+                                           width=size, hfov_deg=hfov_deg, method=method, k=k, tile=tile, chunk=chunk,
+                                           budget=budget)
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(fn(packed, *cams))
+                    compile_s = time.perf_counter() - t0
+                    times = []
+                    for _ in range(repeats):
+                        t0 = time.perf_counter()
+                        jax.block_until_ready(fn(packed, *cams))
+                        times.append(time.perf_counter() - t0)
+                    dt = float(np.median(times))
+                    row = dict(method=method, shade=not d_only, B=b, size=size, P=p, compile_s=compile_s,
+                               frames_per_s=b / dt, rays_per_s=b * size * size / dt)
+                    rows.append(row)
+                    print(f"{method:>6} {'depth' if d_only else 'rgbd':>5} {b:>6} {size:>5} {compile_s:>9.2f} "
+                          f"{dt * 1e3:>9.2f} {row['frames_per_s']:>11.0f} {row['rays_per_s'] / 1e6:>9.2f}", flush=True)
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m envs.render", description=__doc__.splitlines()[0])
+    ap.add_argument("--bench", action="store_true", help="time the renderer and print a table")
+    ap.add_argument("--num-envs", type=int, nargs="+", default=[64])
+    ap.add_argument("--size", type=int, nargs="+", default=[32, 64])
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--houses", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--k", type=int, default=8)
+    ap.add_argument("--budget", type=float, default=2.0)
+    ap.add_argument("--tile", type=int, default=8)
+    ap.add_argument("--chunk", type=int, default=32)
+    ap.add_argument("--rgb-only", action="store_true", help="skip the depth-only rows")
+    ap.add_argument("--png", help="also save one 128x128 frame of the first camera here")
+    args = ap.parse_args(argv)
+    if not args.bench and not args.png:
+        ap.error("nothing to do: pass --bench and/or --png PATH")
+    if args.bench:
+        bench(args.num_envs, args.size, args.methods, (False,) if args.rgb_only else (False, True), args.houses,
+              args.repeats, k=args.k, tile=args.tile, chunk=args.chunk, budget=args.budget)
+    if args.png:
+        from envs.scene import generate_house
+
+        scene = generate_house(0)
+        idx, pos, yaw, pitch = _bench_cameras([scene], 1)
+        rgb, _ = render(scene, pos[0], yaw[0], pitch[0], height=128, width=128, hfov_deg=79.0)
+        save_png(args.png, rgb)
+        print(f"wrote {args.png}")
+
+
+if __name__ == "__main__":
+    main()

@@ -253,7 +253,8 @@ def test_strategies_agree_and_batched_equals_unbatched(houses):
     cams = _batch(houses, 3, seed=5)
     kw = dict(height=32, width=32, hfov_deg=HFOV, return_ids=True)
     rgb, depth, ids = (np.asarray(x) for x in R.render_batch(packed, *cams, method="cull", **kw))
-    for method, extra in (("brute", {}), ("scan", dict(chunk=16)), ("cull", dict(k=3))):   # k=3: fallback
+    # budget 0.05 work chunks per tile overflows: the culling falls back to brute force.
+    for method, extra in (("brute", {}), ("scan", dict(chunk=16)), ("cull", dict(k=3)), ("cull", dict(budget=0.05))):
         other = R.render_batch(packed, *cams, method=method, **extra, **kw)
         np.testing.assert_array_equal(np.asarray(other[2]), ids, err_msg=method)
         np.testing.assert_allclose(np.asarray(other[1]), depth, atol=1e-4, err_msg=method)
