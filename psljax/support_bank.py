@@ -187,6 +187,8 @@ def semantic_expansion(query: jax.Array, bank: jax.Array, temperature: float, ma
         raise ValueError(f"semantic_expansion: query dim {query.shape[-1]} != bank dim {d}")
     if mask is not None and mask.shape != (n,):
         raise ValueError(f"semantic_expansion: mask shape {mask.shape} != ({n},)")
+    if chunk_size is not None and chunk_size < 1:
+        raise ValueError(f"semantic_expansion: chunk_size = {chunk_size} must be >= 1 (or None)")
     lead = query.shape[:-1]
     q = _l2_normalize(query.reshape(-1, d)).astype(bank.dtype)
     c = n if chunk_size is None else min(int(chunk_size), n)

@@ -136,6 +136,8 @@ def test_nearest_neighbour_and_retrieve_goal():
         sb.retrieve_goal(bank, np.ones((2, 5)), 100.0)
     with pytest.raises(ValueError, match="non-finite"):
         sb.retrieve_goal(bank, np.full((8,), np.inf), 100.0)
+    with pytest.raises(ValueError, match="chunk_size = 0"):
+        sb.retrieve_goal(bank, q, 100.0, chunk_size=0)
 
 
 def test_file_round_trip_and_checks(tmp_path):
