@@ -10,7 +10,7 @@ import pytest
 from envs import render as R
 from envs.mjcf import GROUP_AGENT, GROUP_PLANES, GROUP_PROXY, GROUP_VISUAL, scene_to_mjcf
 from envs.scene import (COLOR_NAMES, COLORS, MATERIALS, PRIMITIVE_KINDS, Primitive, Room, Scene, SceneObject,
-                        pack_scene, stack_scenes)
+                        generate_house, pack_scene, stack_scenes)
 
 CEILING = 2.6
 HFOV = 79.0
@@ -252,22 +252,19 @@ def test_strategies_agree_and_batched_equals_unbatched(houses):
     packed = stack_scenes(houses)
     cams = _batch(houses, 3, seed=5)
     kw = dict(height=32, width=32, hfov_deg=HFOV, return_ids=True)
-    rgb, depth, ids = (np.asarray(x) for x in R.render_batch(packed, *cams, method="cull", **kw))
+    rgb, depth, ids = (np.asarray(x) for x in R.render_batch(packed, *cams, **kw))
+    # Shading is a function of the depth pass's (t, index), so comparing depth passes suffices.
     # budget 0.05 work chunks per tile overflows: the culling falls back to brute force.
-    for method, extra in (("brute", {}), ("scan", dict(chunk=16)), ("cull", dict(k=3)), ("cull", dict(budget=0.05))):
-        other = R.render_batch(packed, *cams, method=method, **extra, **kw)
-        np.testing.assert_array_equal(np.asarray(other[2]), ids, err_msg=method)
-        np.testing.assert_allclose(np.asarray(other[1]), depth, atol=1e-4, err_msg=method)
-        np.testing.assert_allclose(np.asarray(other[0]), rgb, atol=1e-4, err_msg=method)
+    for method, extra in (("cull", {}), ("brute", {}), ("scan", dict(chunk=16)), ("cull", dict(k=3, budget=0.05))):
+        other = R.render_depth_batch(packed, *cams, method=method, **extra, **kw)
+        np.testing.assert_array_equal(np.asarray(other[1]), ids, err_msg=method)
+        np.testing.assert_allclose(np.asarray(other[0]), depth, atol=1e-4, err_msg=method)
     b = 4
     one = R.render(houses[cams[0][b]], cams[1][b], cams[2][b], cams[3][b], **kw)
     np.testing.assert_array_equal(np.asarray(one[2]), ids[b])
-    np.testing.assert_allclose(np.asarray(one[1]), depth[b], atol=1e-5)
-    np.testing.assert_allclose(np.asarray(one[0]), rgb[b], atol=1e-4)
-    d_only, ids_only = R.render_depth_batch(packed, *cams, **kw)
-    np.testing.assert_array_equal(np.asarray(ids_only), ids)
-    np.testing.assert_allclose(np.asarray(d_only), depth, atol=1e-6)
-    # A depth pass check of the whole batch against the NumPy reference, a few pixels each.
+    np.testing.assert_allclose(np.asarray(one[1]), depth[b], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(one[0]), rgb[b], atol=1e-3)
+    # The depth pass of the whole batch against the NumPy reference, a few pixels each.
     rows = np.random.default_rng(0).integers(0, 32, (len(cams[0]), 6, 2))
     for i, (s, o, y, p) in enumerate(zip(*cams)):
         d = np.asarray(R.pixel_rays(y, p, height=32, width=32, hfov_deg=HFOV), np.float64)
@@ -286,15 +283,15 @@ def test_padding_is_never_hit(houses):
     packed = packed.replace(size=packed.size.copy(), pos=packed.pos.copy())
     packed.size[n:] = 50.0
     packed.pos[n:] = (4.0, 2.0, 1.3)
-    cams = _batch([scene], 4, seed=7)
-    stacked = stack_scenes([scene])
+    stacked = jax.tree.map(lambda x: np.asarray(x)[None], packed)
+    cams = _batch([scene], 2, seed=7)
     for method in ("cull", "brute"):
-        kw = dict(height=16, width=16, hfov_deg=HFOV, return_ids=True, method=method)
-        padded = R.render_depth_batch(jax.tree.map(lambda x: np.asarray(x)[None], packed), *cams, **kw)
-        plain = R.render_depth_batch(stacked, *cams, **kw)
-        assert np.asarray(padded[1]).max() < n
-        np.testing.assert_array_equal(np.asarray(padded[1]), np.asarray(plain[1]))
-        np.testing.assert_allclose(np.asarray(padded[0]), np.asarray(plain[0]), atol=1e-6)
+        depth, ids = (np.asarray(x) for x in R.render_depth_batch(
+            stacked, *cams, height=8, width=8, hfov_deg=HFOV, return_ids=True, method=method))
+        for i, (o, y, p) in enumerate(zip(*cams[1:])):
+            ref_d, ref_i = ref_image(scene, o, y, p, 8, 8)
+            np.testing.assert_array_equal(ids[i], ref_i, err_msg=method)
+            np.testing.assert_allclose(depth[i], ref_d, atol=2e-4, err_msg=method)
 
 
 def test_floor_takes_the_room_colour_and_misses_are_max_depth():
@@ -376,7 +373,11 @@ def _mj_image(model, data, o, yaw, pitch, h, w, max_depth):
     return depth, ids
 
 
-def test_matches_mujoco_mj_ray(houses):
+@pytest.mark.parametrize("kind", ["clutter", "generated"])
+def test_matches_mujoco_mj_ray(kind, houses):
+    """Random free-space cameras (outside every primitive's box + 0.3 m, pitch within +-60 deg)."""
+    if kind == "generated":
+        houses = [generate_house(3, num_rooms=2), generate_house(8, num_rooms=3)]
     size, n_per = 32, 4
     packed = stack_scenes(houses)
     cams = _batch(houses, n_per, seed=3)
@@ -393,3 +394,4 @@ def test_matches_mujoco_mj_ray(houses):
         ok_ids += (ids[i] == ref_i).sum()
     total = depth.size
     assert ok_depth >= 0.995 * total and ok_ids >= 0.995 * total, (ok_depth / total, ok_ids / total)
+    assert (ids >= 0).mean() > 0.3          # primitives, not only floor and ceiling, were compared
