@@ -19,6 +19,7 @@ class AgentConfig:
     """The embodied agent: a cylinder-like body (capsule in MJX), a pinhole RGB-D camera on top."""
 
     radius: float = 0.18          # m
+    clearance: float = 0.01       # m: a forward step is blocked when it would come closer than this
     height: float = 0.88          # m
     camera_height: float = 0.88   # m above the floor
     forward_step: float = 0.25    # m per MOVE_FORWARD
@@ -30,6 +31,7 @@ class AgentConfig:
         for f in ("radius", "height", "camera_height", "forward_step", "turn_deg", "tilt_deg"):
             v = getattr(self, f)
             _check(v > 0, "agent", f, v, "> 0")
+        _check(0 <= self.clearance < self.radius, "agent", "clearance", self.clearance, "in [0, radius)")
         _check(0 <= self.pitch_limit_deg <= 90, "agent", "pitch_limit_deg", self.pitch_limit_deg, "in [0, 90]")
         _check(self.height > 2 * self.radius, "agent", "height", self.height, "> 2 * radius")
 

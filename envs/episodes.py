@@ -226,7 +226,7 @@ def build_episode_space(scenes: list[Scene], num_goals: int, seed: int = 0, task
     """Occupancy grid + goal pool of every scene (rng seeded by (seed, house seed)), stacked."""
     pools = []
     for scene in scenes:
-        grid = geodesic.occupancy_grid(scene, cell=cell, inflate=agent.radius, agent_height=agent.height)
+        grid = geodesic.occupancy_grid(scene, cell=cell, inflate=agent.radius + agent.clearance, agent_height=agent.height)
         pools.append(goal_pool(scene, grid, num_goals, np.random.default_rng([seed, scene.seed])))
     return stack_pools(pools, task, field_dtype)
 
@@ -427,7 +427,7 @@ class _House:
 
 
 def _house(scene: Scene, agent: AgentConfig) -> _House:
-    grid = geodesic.occupancy_grid(scene, inflate=agent.radius, agent_height=agent.height)
+    grid = geodesic.occupancy_grid(scene, inflate=agent.radius + agent.clearance, agent_height=agent.height)
     graph = geodesic.grid_graph(np.asarray(grid.free), grid.cell)
     floor = main_component(grid, graph)
     return _House(scene, grid, graph, floor, np.argwhere(floor))
@@ -787,7 +787,7 @@ def build_eval_episodes(eps: list[dict], scenes: list[Scene], agent: AgentConfig
         raise ValueError(f"build_eval_episodes: scene seeds {[s.seed for s in scenes]} repeat")
     grids, graphs, fields, field_of = [], [], [], {}
     for s in scenes:
-        grids.append(geodesic.occupancy_grid(s, cell=cell, inflate=agent.radius, agent_height=agent.height))
+        grids.append(geodesic.occupancy_grid(s, cell=cell, inflate=agent.radius + agent.clearance, agent_height=agent.height))
         graphs.append(geodesic.grid_graph(np.asarray(grids[-1].free), cell))
     rows = []
     for ep in eps:

@@ -141,7 +141,7 @@ def cell_centers(grid_shape: tuple[int, int], origin, cell: float) -> np.ndarray
     return np.stack([origin[0] + ix * cell, origin[1] + iy * cell], -1)
 
 
-def occupancy_grid(scene: Scene, cell: float = GRID_CELL, inflate: float = AgentConfig.radius,
+def occupancy_grid(scene: Scene, cell: float = GRID_CELL, inflate: float = AgentConfig.radius + AgentConfig.clearance,
                    agent_height: float = AgentConfig.height, chunk: int = 64) -> Grid:
     """Rasterise the navigable floor of `scene` (see module docstring); the grid covers
     `scene.bounds` with cells of `cell` metres. `chunk` footprints are tested at a time."""

@@ -2,11 +2,11 @@
 
 Motion is kinematic, as in habitat: MOVE_FORWARD proposes (x, y) + forward_step * (cos yaw,
 sin yaw); MJX places the agent there (`mjx.kinematics`) and collides it with the house's
-collision proxies (`mjx.collision`); if the agent would come within `CLEARANCE` of a proxy the
+collision proxies (`mjx.collision`); if the agent would come within `agent.clearance` of a proxy the
 step does not happen (no sliding) and `collided` is True. Turns and tilts never collide (the
 agent is vertical and round); pitch saturates at +-pitch_limit.
 
-The MJX collider is a sphere of radius agent.radius + CLEARANCE at half the agent's height (see
+The MJX collider is a sphere of radius agent.radius + agent.clearance at half the agent's height (see
 `envs.mjcf.agent_xml`): against proxies spanning the whole agent band it has exactly the contacts
 of the agent's capsule, and mujoco-mjx 3.17's capsule-box test misses contacts near box corners
 (the segment lies beside a vertical edge within ~8 deg of a face normal: neither its face nor its
@@ -40,7 +40,6 @@ from envs.scene import Scene
 
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN = range(6)
 NUM_ACTIONS = 6
-CLEARANCE = 0.01     # m: a forward step is blocked when the agent would come closer than this
 DEFAULT_SLOTS = 8    # K: proxies fed to MJX per check
 _FAR = 1.0e4         # m: padding proxies sit this far away on both x and y
 _PAD_SIZE = 0.01     # m: half extent of padding proxies
@@ -93,11 +92,11 @@ def build_world_geoms(scenes: Sequence[Scene], max_geoms: int, agent: AgentConfi
 
 def template_mjcf(num_slots: int, agent: AgentConfig = AgentConfig()) -> str:
     """MJCF of the template: `num_slots` box proxies (`slot_{k}`, geoms 0..K-1) and the agent,
-    whose collider is a sphere of radius agent.radius + CLEARANCE at half the agent's height."""
+    whose collider is a sphere of radius agent.radius + agent.clearance at half the agent's height."""
     slots = [f'<geom name="slot_{k}" type="box" size="{_PAD_SIZE} {_PAD_SIZE} {_PAD_SIZE}" '
              f'pos="{_FAR} {_FAR} {agent.height / 2}" group="{GROUP_PROXY}" {PROXY_BITS}/>'
              for k in range(num_slots)]
-    return mjcf_document(f"template_{num_slots}", slots, agent_xml(agent, "sphere", CLEARANCE))
+    return mjcf_document(f"template_{num_slots}", slots, agent_xml(agent, "sphere", agent.clearance))
 
 
 def make_template(num_slots: int = DEFAULT_SLOTS,
@@ -123,7 +122,7 @@ def contact_distance(mjx_model: mjx.Model, geoms: WorldGeoms, xy: jax.Array) -> 
     """Smallest MJX contact distance (m) between the template's agent collider at xy (2,) and one
     house's proxies (WorldGeoms (G, ...), G >= K slots).
 
-    < 0: the collider penetrates that deep, i.e. the agent comes within CLEARANCE of a proxy by
+    < 0: the collider penetrates that deep, i.e. the agent comes within agent.clearance of a proxy by
     that much. >= 0: no contact (MJX reports only a sentinel distance then, not the gap).
     """
     k = mjx_model.ngeom - 1
@@ -146,7 +145,7 @@ def contact_distance(mjx_model: mjx.Model, geoms: WorldGeoms, xy: jax.Array) -> 
 
 
 def in_collision(mjx_model: mjx.Model, geoms: WorldGeoms, xy: jax.Array) -> jax.Array:
-    """True when the agent at xy (2,) would come within CLEARANCE of a proxy (MJX contacts)."""
+    """True when the agent at xy (2,) would come within agent.clearance of a proxy (MJX contacts)."""
     return contact_distance(mjx_model, geoms, xy) < 0.0
 
 
@@ -184,7 +183,7 @@ def free_start_poses(scenes: Sequence[Scene], num: int, rng: np.random.Generator
                      agent: AgentConfig = AgentConfig()) -> tuple[np.ndarray, np.ndarray]:
     """Random collision-free agent positions inside the rooms: (scene index (num,), xy (num, 2)).
 
-    Host-side rejection sampling against the proxies' planar distance (radius + 2 * CLEARANCE)."""
+    Host-side rejection sampling against the proxies' planar distance (radius + 2 * agent.clearance)."""
     index = rng.integers(0, len(scenes), num)
     xy = np.zeros((num, 2), np.float32)
     for s, scene in enumerate(scenes):
@@ -197,7 +196,7 @@ def free_start_poses(scenes: Sequence[Scene], num: int, rng: np.random.Generator
                 break
             room = rects[rng.integers(0, len(rects), 4 * len(rows) + 16)]
             cand = room[:, :2] + rng.uniform(size=(len(room), 2)) * (room[:, 2:] - room[:, :2])
-            clear = rect_distance(cand, boxes).min(-1, initial=np.inf) > agent.radius + 2 * CLEARANCE
+            clear = rect_distance(cand, boxes).min(-1, initial=np.inf) > agent.radius + 2 * agent.clearance
             found.extend(cand[clear])
         if len(found) < len(rows):
             raise ValueError(f"scene {scene.seed}: found only {len(found)} of {len(rows)} free start positions")

@@ -110,7 +110,7 @@ def scene():
 
 @pytest.fixture(scope="module")
 def grid(scene):
-    return geodesic.occupancy_grid(scene, cell=0.1)
+    return geodesic.occupancy_grid(scene, cell=0.1)  # default inflate: radius + clearance
 
 
 def test_object_footprint_is_the_tight_union_box(scene):
@@ -145,7 +145,7 @@ def test_occupancy_matches_per_cell_loop(scene, grid):
         for ix in range(w):
             p = (grid.origin[0] + ix * 0.1, grid.origin[1] + iy * 0.1)
             in_room = any(r.rect[0] <= p[0] <= r.rect[2] and r.rect[1] <= p[1] <= r.rect[3] for r in scene.rooms)
-            clear = all(_point_rect_distance_ref(p, b) >= 0.18 for b in boxes)
+            clear = all(_point_rect_distance_ref(p, b) >= 0.18 + 0.01 for b in boxes)
             ref[iy, ix] = in_room and clear
     np.testing.assert_array_equal(grid.free, ref)
     # The doorway is open (lintel ignored) and the sofa blocks its own centre.

@@ -11,7 +11,7 @@ import pytest
 from envs.config import AgentConfig
 from envs.mjcf import collision_proxies, scene_to_mjcf
 from envs.scene import generate_house
-from envs.physics import (CLEARANCE, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, AgentPose,
+from envs.physics import (LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, AgentPose,
                           build_world_geoms, free_start_poses, in_collision, make_rollout, make_template,
                           move_agent)
 from test_mjcf import hand_built_scene
@@ -100,7 +100,7 @@ def test_free_space_kinematics(step_in_room):
 
 
 def test_forward_into_wall_is_blocked(step_in_room):
-    # Wall face at x = 3.95. From x = 3.50 the step ends 0.20 m from it (free, > r + CLEARANCE);
+    # Wall face at x = 3.95. From x = 3.50 the step ends 0.20 m from it (free, > r + clearance);
     # from 3.53 it would end 0.17 m away: inside the radius, so it does not happen.
     # Facing the yawed chair (proxy centre ~(1.15, 1.01)) from 0.6 m away along its axis.
     xs = np.array([[3.50, 2.0], [3.53, 2.0], [3.53, 2.0], [1.15 + 0.6, 1.01]])
@@ -114,7 +114,7 @@ def test_forward_into_wall_is_blocked(step_in_room):
 
 @pytest.mark.parametrize("slots", [SLOTS, MAX_GEOMS], ids=["culled8", "all"])
 def test_mjx_verdict_matches_reference(houses, world, slots):
-    """Random positions over each house: MJX blocked <=> reference distance < r + CLEARANCE."""
+    """Random positions over each house: MJX blocked <=> reference distance < r + clearance."""
     _, mjx_model = make_template(slots)
     verdict = jax.jit(jax.vmap(lambda g, p: in_collision(mjx_model, g, p), in_axes=(None, 0)))
     rng = np.random.default_rng(1)
@@ -122,7 +122,7 @@ def test_mjx_verdict_matches_reference(houses, world, slots):
         x0, y0, x1, y1 = scene.bounds
         xy = rng.uniform([x0, y0], [x1, y1], (2048, 2)).astype(np.float32)
         blocked = np.asarray(verdict(jax.tree.map(lambda x: x[i], world), xy))
-        ref = clearance_reference(xy, scene) - (AGENT.radius + CLEARANCE)
+        ref = clearance_reference(xy, scene) - (AGENT.radius + AGENT.clearance)
         sure = np.abs(ref) > 1e-4
         np.testing.assert_array_equal(blocked[sure], ref[sure] < 0)
         assert 0.05 < blocked.mean() < 0.95  # both verdicts occur
@@ -154,11 +154,11 @@ def test_random_rollouts_never_penetrate(houses, rollout):
         env = index == s
         # every visited pose keeps the clearance (independent NumPy reference)
         xy = np.concatenate([np.asarray(start.xy)[env], traj.xy[:, env].reshape(-1, 2)])
-        assert clearance_reference(xy, scene).min() >= AGENT.radius + CLEARANCE - 1e-4
+        assert clearance_reference(xy, scene).min() >= AGENT.radius + AGENT.clearance - 1e-4
         # every collided flag is what the reference says about the proposed position
         heading = np.stack([np.cos(prev_yaw), np.sin(prev_yaw)], -1)
         proposed = (prev_xy + AGENT.forward_step * heading)[:, env][forward[:, env]]
-        ref = clearance_reference(proposed, scene) - (AGENT.radius + CLEARANCE)
+        ref = clearance_reference(proposed, scene) - (AGENT.radius + AGENT.clearance)
         sure = np.abs(ref) > 1e-4
         np.testing.assert_array_equal(collided[:, env][forward[:, env]][sure], ref[sure] < 0)
         # CPU MuJoCo on the scene's own MJCF (capsule agent, exact): no contact at any 25th pose
