@@ -1,0 +1,104 @@
+"""Zero-shot figures of a VLM on held-out (test-split) houses.
+
+    python -m psljax.vlm.report --houses 40 --images 4000 [--model psljax/world-small] [--card]
+
+Views come from psljax.vlm.data (object views only, labelled by the dominant object). Figures:
+top-1 accuracy of the category (among all envs.scene.OBJECT_CATEGORIES, prompt "a photo of a
+{category}"), the colour (among COLOR_NAMES, "a {color} object"; windows excluded, descriptions
+name them without colour) and the material (among MATERIALS, "a {material} object"), and
+image-to-text recall@1/5 over the distinct instance descriptions (intrinsic + extrinsic,
+envs.episodes.describe) of the views' houses, each view ranked against its own house's. The same
+figures for a random-weight model of the same config give the floor.
+"""
+import argparse
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.scene import COLOR_NAMES, MATERIALS, OBJECT_CATEGORIES, house_seeds
+from psljax.clip.load import encode_image, encode_text, load_clip, tokenize
+from psljax.vlm import data as vdata
+
+
+def _normed(x):
+    return x / jnp.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def _text(bundle, texts) -> np.ndarray:
+    return np.asarray(_normed(encode_text(bundle, bundle.params["text"], jnp.asarray(tokenize(texts, bundle)))))
+
+
+def image_embeddings(bundle, images: np.ndarray, batch: int = 256) -> np.ndarray:
+    """(N, S, S, 3) uint8 -> (N, D) L2-normalised image embeddings."""
+    fn = jax.jit(lambda p, x: _normed(encode_image(bundle, p, x.astype(jnp.float32) / 255.0)))
+    return np.concatenate([np.asarray(fn(bundle.params["image"], images[s:s + batch]))
+                           for s in range(0, len(images), batch)])
+
+
+def _top1(emb, names, truth, prompt, bundle) -> float:
+    text = _text(bundle, [prompt(n) for n in names])
+    pred = np.asarray(names)[np.argmax(emb @ text.T, axis=1)]
+    return float(np.mean(pred == truth))
+
+
+def zero_shot(bundle, ds: vdata.Dataset) -> dict:
+    """The module docstring's figures (fractions in [0, 1]) over the object views of `ds`."""
+    obj = ds.object_id >= 0
+    if not obj.any():
+        raise ValueError("zero_shot: the dataset has no object views")
+    emb = image_embeddings(bundle, ds.images[obj])
+    cat, col, mat, house, desc = (np.asarray(a)[obj] for a in (ds.category, ds.color, ds.material, ds.house,
+                                                               ds.description))
+    coloured = cat != "window"
+    out = {"views": int(obj.sum()),
+           "category_top1": _top1(emb, OBJECT_CATEGORIES, cat, vdata.category_prompt, bundle),
+           "color_top1": _top1(emb[coloured], COLOR_NAMES, col[coloured], vdata.color_prompt, bundle),
+           "material_top1": _top1(emb, MATERIALS, mat, vdata.material_prompt, bundle)}
+    ranks = np.empty(len(desc), np.int64)
+    for h in np.unique(house):
+        rows = np.flatnonzero(house == h)
+        texts = sorted(set(desc[rows]))
+        scores = emb[rows] @ _text(bundle, texts).T
+        truth = scores[np.arange(len(rows)), [texts.index(d) for d in desc[rows]]]
+        ranks[rows] = (scores > truth[:, None]).sum(axis=1)
+    out["retrieval_r1"] = float(np.mean(ranks < 1))
+    out["retrieval_r5"] = float(np.mean(ranks < 5))
+    out["descriptions_per_house"] = float(np.mean([len(set(desc[house == h])) for h in np.unique(house)]))
+    return out
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m psljax.vlm.report", description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default="psljax/world-small", help="a load_clip name")
+    p.add_argument("--pretrained", default=None, help="load_clip's pretrained (default: the shipped weights)")
+    p.add_argument("--houses", type=int, default=40, help="test-split houses")
+    p.add_argument("--images", type=int, default=4000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--card", default=None, help="a card .json to record the figures in (key 'zero_shot')")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    import psljax.vlm  # noqa: F401  registers psljax/world-small
+
+    args = parse_args(argv)
+    ds = vdata.make_dataset(house_seeds("test", args.houses), args.images, seed=args.seed, random_views=False,
+                            progress=True)
+    trained = load_clip(args.model, args.pretrained)
+    floor = load_clip(args.model, "random", seed=args.seed) if args.model == "psljax/world-small" else None
+    figures = {"houses": f"test:{args.houses}", "model_id": trained.model_id, "trained": zero_shot(trained, ds)}
+    if floor is not None:
+        figures["random_weights"] = zero_shot(floor, ds)
+    print(json.dumps(figures, indent=1))
+    if args.card:
+        with open(args.card) as f:
+            card = json.load(f)
+        card["zero_shot"] = figures
+        with open(args.card, "w") as f:
+            json.dump(card, f, indent=1, sort_keys=True)
+
+
+if __name__ == "__main__":
+    main()
