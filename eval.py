@@ -1,0 +1,75 @@
+"""Evaluate a trained run on a navigation task: jitted batch evaluation (`psljax.evaluate`).
+
+  python eval.py --run runs/default-20260101-120000 --task objectnav
+  python eval.py --run RUN --task instancenav_text --goal-mode text --seeds 3 --videos 4
+  python eval.py --run RUN --task objectnav --all-checkpoints     # sweep; marks the best
+  python eval.py --list-tasks
+
+Episodes: --episodes FILE (habitat-style json.gz, `python -m envs.episodes`), else
+data/datasets/<kind>/val/val.json.gz when present, else a small dataset generated once from
+held-out val houses into RUN/eval/datasets/<kind>/. Writes RUN/eval/<task>-<goal_mode>.json
+(per-episode and aggregated metrics, overall and per category) and prints the paper's table;
+the sweep writes RUN/eval/sweep-<task>-<goal_mode>.{csv,png} and best-<task>-<goal_mode>.json.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def parse_args(argv):
+    from psljax.evaluate import GOAL_MODES, TASKS
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", help="run directory made by train.py")
+    p.add_argument("--task", choices=tuple(TASKS))
+    p.add_argument("--checkpoint", default="latest", help="STEP (update number), 'best' (after a sweep) or 'latest'")
+    p.add_argument("--episodes", default=None, help="episode dataset file (json.gz)")
+    p.add_argument("--goal-mode", choices=GOAL_MODES, default=None, help="text goals: sei (default), text, nearest")
+    p.add_argument("--seeds", type=int, default=1, help="repeat with seeds 0..N-1; report mean and std")
+    p.add_argument("--num-envs", type=int, default=None, help="episodes per batch (default: all at once)")
+    p.add_argument("--max-steps", type=int, default=None, help="default: the run's env.max_steps")
+    p.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled, as the reference)")
+    p.add_argument("--videos", type=int, default=0, metavar="K", help="write K episodes as mp4 (gif without ffmpeg)")
+    p.add_argument("--no-baselines", action="store_true", help="skip the random and forward-only rows")
+    p.add_argument("--all-checkpoints", action="store_true", help="evaluate every checkpoint; mark the best")
+    p.add_argument("--cache-dir", default=".cache", help="where train.py kept goal-view stores (support bank)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--list-tasks", action="store_true")
+    args = p.parse_args(argv)
+    if not args.list_tasks and (not args.run or not args.task):
+        p.error("--run and --task are required (or --list-tasks)")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    from psljax import evaluate
+    if args.list_tasks:
+        for task, note in evaluate.TASK_NOTES.items():
+            modes = "image goal" if evaluate.TASKS[task][1] == "image" else "goal modes " + ", ".join(evaluate.GOAL_MODES)
+            print(f"{task:18s} {note} ({modes})")
+        return None
+    common = dict(episodes_path=args.episodes, goal_mode=args.goal_mode, seeds=args.seeds, num_envs=args.num_envs,
+                  deterministic=args.deterministic, max_steps=args.max_steps, cache_dir=args.cache_dir,
+                  progress=not args.no_progress)
+    if args.all_checkpoints:
+        from psljax import sweep
+        out = sweep.sweep(args.run, args.task, **common)
+        print(out["table"])
+        print(f"wrote {out['csv']}, {out['png']}; best checkpoint {out['best']['step']} -> {out['best_file']}")
+        return out
+    report = evaluate.evaluate_run(args.run, args.task, checkpoint=args.checkpoint, videos=args.videos,
+                                   baselines=not args.no_baselines, **common)
+    print(report["table"])
+    print(f"checkpoint {report['checkpoint']} ({report['env_steps']} env steps), {report['num_episodes']} episodes "
+          f"of {report['episodes_file']}; wrote {report['path']}")
+    for v in report.get("videos", []):
+        print(f"video {v}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,758 @@
+"""Batch evaluation on episode datasets (paper Sec. 5): every episode of a batch runs as one parallel
+environment in one jitted program, a `lax.scan` over steps of vmapped episodes.
+
+Evaluation starts each episode from its dataset start pose and goal (no random reset) and freezes
+an episode once it ends (STOP, or `max_steps` actions): its state, metrics and recurrent state no
+longer change, and its later actions are recorded as STOP. Metrics follow habitat
+(`envs.metrics`): success = STOP with geodesic distance to the nearest goal point below the task's
+success distance (ImageNav 1.0 m to the goal position, ObjectNav / InstanceNav 0.1 m to a
+viewpoint), spl, soft_spl, distance_to_goal (m, at the end), num_steps.
+
+Goals, per task (`TASKS`): ImageNav and InstanceNav-image render the goal image of the episode's
+goal camera (ImageNav: the agent's height, HFOV 90; InstanceNav: another height and HFOV) at the
+goal-view store's size and embed it with the run's frozen CLIP image tower, L2-normalised like the
+training goal views; ObjectNav and InstanceNav-text build a CLIP text query
+(`psljax.text_queries`) and turn it into a goal embedding by the goal mode (`GOAL_MODES`):
+'sei' semantic expansion over the support bank (Eq. 3), 'text' the raw text embedding (the
+paper's "without SEI" row), 'nearest' the nearest bank member.
+
+Randomness: episode e of seed s draws its step-t action with key fold_in(fold_in(key(s), e), t),
+so an episode's actions do not depend on which batch it ran in.
+
+    policy = agent_policy(agent_cfg, clip_fn, deterministic=False)
+    result = evaluate(policy, (agent_params, frozen), dataset, settings, seed=0)
+    result.metrics["success"]   # (E,) per episode
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+
+from envs import episodes as episodes_lib
+from envs import metrics, mjcf, physics, render
+from envs.config import OBJECT_SUCCESS_DISTANCE, AgentConfig, CameraConfig, TaskConfig
+from envs.physics import MOVE_FORWARD, NUM_ACTIONS, STOP
+from envs.scene import Scene, stack_scenes
+
+# task -> (episode dataset kind, goal kind)
+TASKS = {"imagenav": ("imagenav", "image"), "objectnav": ("objectnav", "text"),
+         "instancenav_image": ("instancenav", "image"), "instancenav_text": ("instancenav", "text")}
+TASK_NOTES = {"imagenav": "goal image from the agent's own camera; success within 1.0 m of the goal",
+              "objectnav": "text goal = category; any instance; success within 0.1 m of a viewpoint",
+              "instancenav_image": "goal image from a camera unlike the agent's; one instance; 0.1 m",
+              "instancenav_text": "intrinsic + extrinsic description; one instance; 0.1 m"}
+GOAL_MODES = ("sei", "text", "nearest")
+METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "collisions")
+PERCENT = ("success", "spl", "soft_spl")  # reported in percent, as in the paper
+
+
+def check_task(task: str, goal_mode: str | None = None) -> str:
+    """The goal mode used for `task` ('image' for image goals); ValueError naming a bad value."""
+    if task not in TASKS:
+        raise ValueError(f"task = {task!r}: expected one of {tuple(TASKS)}")
+    if TASKS[task][1] == "image":
+        return "image"
+    goal_mode = goal_mode or "sei"
+    if goal_mode not in GOAL_MODES:
+        raise ValueError(f"goal mode = {goal_mode!r}: expected one of {GOAL_MODES} for the text task {task}")
+    return goal_mode
+
+
+def success_distance(task: str) -> float:
+    """Success radius (m): 1.0 to the ImageNav goal, 0.1 to an object viewpoint (REFERENCE.md)."""
+    return TaskConfig.success_distance if TASKS[task][0] == "imagenav" else OBJECT_SUCCESS_DISTANCE
+
+
+def dataset_kind(eps: list[dict]) -> str:
+    """'imagenav', 'objectnav' or 'instancenav' from the fields of loaded episodes."""
+    first = eps[0]
+    return "instancenav" if "goal_object_id" in first else "objectnav" if "object_category" in first else "imagenav"
+
+
+# ----------------------------------------------------------------------------------------------
+# The evaluation world and the pure rollout.
+
+
+@flax.struct.dataclass
+class EvalDataset:
+    """E episodes over S houses with their goals, as device arrays.
+
+    packed: the renderer's stacked PackedScene (S, ...); geoms: physics.WorldGeoms (S, ...);
+    episodes: envs.episodes.EvalEpisodes; goal (E, D) float32 goal embeddings;
+    goal_rgb (E, H, W, 3) uint8 goal images at the agent's camera size, or None (only agents that
+    read the goal image need them).
+    """
+
+    packed: Any
+    geoms: Any
+    episodes: episodes_lib.EvalEpisodes
+    goal: Any
+    goal_rgb: Any = None
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.goal.shape[0])
+
+
+class EvalSettings(NamedTuple):
+    """Static settings of a rollout: max_steps actions per episode, the success radius (m), the
+    agent's camera and body."""
+
+    max_steps: int
+    success_distance: float
+    camera: CameraConfig = CameraConfig()
+    agent: AgentConfig = AgentConfig()
+
+
+class Policy(NamedTuple):
+    """init_carry(B) -> recurrent state; act(params, obs, carry, keys (B,)) -> (actions (B,) int32,
+    carry). obs: rgb (B, H, W, 3) uint8, depth (B, H, W, 1) m, goal (B, D), goal_rgb (B, H, W, 3)
+    uint8 when the dataset has goal images, prev_action (B,) int32, first (B,) bool."""
+
+    init_carry: Callable
+    act: Callable
+
+
+@flax.struct.dataclass
+class EvalState:
+    """B running episodes. index (B,) into the dataset; key (B,) per-episode keys; xy (B, 2),
+    yaw, pitch (B,) pose; distance (B,) m; stats: metrics.EpisodeStats (B,); done (B,) bool;
+    result: {metric: (B,)} (the final metrics once done); carry, prev_action, first: the policy's."""
+
+    index: Any
+    key: Any
+    xy: Any
+    yaw: Any
+    pitch: Any
+    distance: Any
+    stats: metrics.EpisodeStats
+    done: Any
+    result: dict
+    carry: Any
+    prev_action: Any
+    first: Any
+
+
+def build_dataset(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, goal, goal_rgb=None,
+                  agent: AgentConfig = AgentConfig()) -> EvalDataset:
+    """Stack the houses for the renderer and physics (as `envs.nav_env.build_houses` does, without
+    a training goal pool) beside the episodes and their goal embeddings (E, D)."""
+    max_geoms = max(physics.DEFAULT_SLOTS, max(len(mjcf.collision_proxies(s, agent)) for s in scenes))
+    goal = jnp.asarray(goal, jnp.float32)
+    if goal.ndim != 2 or goal.shape[0] != ev.house.shape[0]:
+        raise ValueError(f"goal embeddings have shape {goal.shape}: expected ({ev.house.shape[0]}, D)")
+    return EvalDataset(packed=stack_scenes(scenes), geoms=physics.build_world_geoms(scenes, max_geoms, agent),
+                       episodes=ev, goal=goal, goal_rgb=None if goal_rgb is None else jnp.asarray(goal_rgb))
+
+
+def _where(cond, new, old):
+    def pick(a, b):
+        c = cond.reshape(cond.shape + (1,) * (a.ndim - cond.ndim))
+        return jnp.where(c, a, b)
+    return jax.tree.map(pick, new, old)
+
+
+def _observe(data: EvalDataset, s: EvalState, settings: EvalSettings) -> dict:
+    cam = settings.camera
+    house = data.episodes.house[s.index]
+    position = jnp.concatenate([s.xy, jnp.full(s.xy.shape[:-1] + (1,), settings.agent.camera_height)], -1)
+    rgb, depth = render.render_batch(data.packed, house, position, s.yaw, s.pitch, height=cam.height,
+                                     width=cam.width, hfov_deg=cam.hfov_deg, max_depth=cam.max_depth)
+    obs = {"rgb": jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8), "depth": depth[..., None],
+           "goal": data.goal[s.index], "prev_action": s.prev_action, "first": s.first}
+    if data.goal_rgb is not None:
+        obs["goal_rgb"] = data.goal_rgb[s.index]
+    return obs
+
+
+def _distance(ev: episodes_lib.EvalEpisodes, index, xy):
+    """Geodesic distance (B,) m of points xy (B, 2) to the nearest goal point of episodes index (B,)."""
+    return jax.vmap(lambda i, p: episodes_lib.eval_distance(ev, i, p))(index, xy)
+
+
+def init_state(policy: Policy, data: EvalDataset, index, seed_key) -> EvalState:
+    """Episodes `index` (B,) at their start poses (camera level), before any action."""
+    ev = data.episodes
+    xy, yaw = ev.start_xy[index], ev.start_yaw[index]
+    d0 = _distance(ev, index, xy)
+    stats = jax.vmap(metrics.EpisodeStats.start)(d0)
+    b = index.shape[0]
+    zeros = jnp.zeros((b,), jnp.float32)
+    return EvalState(index=index, key=jax.vmap(lambda i: jax.random.fold_in(seed_key, i))(index), xy=xy, yaw=yaw,
+                     pitch=zeros, distance=d0, stats=stats, done=jnp.zeros((b,), bool),
+                     result={m: zeros for m in METRICS}, carry=policy.init_carry(b),
+                     prev_action=jnp.zeros((b,), jnp.int32), first=jnp.ones((b,), bool))
+
+
+def step(policy: Policy, params, data: EvalDataset, s: EvalState, t, settings: EvalSettings, mjx_model):
+    """One action of every running episode at step t; ended episodes stay as they are.
+    Returns (state, (xy (B, 2), yaw, pitch, action (B,)) after the step)."""
+    obs = _observe(data, s, settings)
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(s.key)
+    action, carry = policy.act(params, obs, s.carry, keys)
+    action = jnp.where(s.done, STOP, action.astype(jnp.int32))
+    geoms = jax.tree.map(lambda a: a[data.episodes.house[s.index]], data.geoms)
+    pose = physics.AgentPose(xy=s.xy, yaw=s.yaw, pitch=s.pitch)
+    pose, collided = jax.vmap(lambda g, p, a: physics.move_agent(mjx_model, g, p, a, settings.agent))(
+        geoms, pose, action)
+    distance = _distance(data.episodes, s.index, pose.xy)
+    stats = jax.vmap(lambda st, a, b, c: st.update(a, b, c))(s.stats, s.xy, pose.xy, collided)
+    stop = action == STOP
+    nav = jax.vmap(lambda st, sp, d: metrics.navigation_metrics(st, sp, d, settings.success_distance))(
+        stats, stop, distance)
+    done = stop | (stats.num_steps >= settings.max_steps)
+    new = s.replace(xy=pose.xy, yaw=pose.yaw, pitch=pose.pitch, distance=distance, stats=stats, done=done,
+                    result={m: nav[m] for m in METRICS}, carry=carry, prev_action=action,
+                    first=jnp.zeros_like(s.first))
+    kept = s.replace(first=jnp.zeros_like(s.first))
+    s = _where(s.done, kept, new)
+    return s, (s.xy, s.yaw, s.pitch, action)
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(policy: Policy, settings: EvalSettings, chunk: int):
+    """jit of init and of `chunk` steps (params and the dataset are arguments, so one program
+    serves every checkpoint of a run and every dataset of the same shapes)."""
+    _, mjx_model = physics.make_template(physics.DEFAULT_SLOTS, settings.agent)
+
+    def run(params, data, s, t0):
+        def body(s, t):
+            return step(policy, params, data, s, t, settings, mjx_model)
+        return jax.lax.scan(body, s, t0 + jnp.arange(chunk))
+
+    return jax.jit(functools.partial(init_state, policy)), jax.jit(run)
+
+
+class EvalResult(NamedTuple):
+    """metrics {name: (E,) float}; trajectory {xy (T+1, E, 2), yaw, pitch (T+1, E), action (T, E)}
+    with T the steps run (frames after an episode's end repeat its final pose)."""
+
+    metrics: dict
+    trajectory: dict
+
+
+def check_dataset(policy_inputs, data: EvalDataset, settings: EvalSettings) -> None:
+    """ValueError before compiling when an agent's inputs do not fit the dataset."""
+    if "goal_rgb" in policy_inputs and data.goal_rgb is None:
+        raise ValueError("this agent reads the goal image (goal_rgb): the dataset has no goal images "
+                         "(text-goal tasks cannot serve a layout_only agent)")
+    if settings.max_steps < 1:
+        raise ValueError(f"max_steps = {settings.max_steps}: must be >= 1")
+
+
+def evaluate(policy_fn: Policy, params, dataset: EvalDataset, settings: EvalSettings, *, seed: int = 0,
+             num_envs: int | None = None, chunk_steps: int = 16, progress: bool = True,
+             on_batch: Callable | None = None, desc: str = "eval") -> EvalResult:
+    """Run every episode of `dataset` with `policy_fn` (module docstring); returns an EvalResult.
+
+    Episodes run `num_envs` at a time (default: all in one batch; the last batch is padded with
+    repeats of its last episode, dropped from the results), `chunk_steps` steps per jitted call
+    (a tqdm bar counts them; a batch stops once all its episodes ended). on_batch(indices (B,),
+    metrics {name: (B,)}) is called after each batch (e.g. to append results to a file).
+    """
+    e = dataset.num_episodes
+    b = min(num_envs or e, e)
+    if b < 1:
+        raise ValueError(f"num_envs = {num_envs}: must be >= 1")
+    chunk = max(1, min(chunk_steps, settings.max_steps))
+    init, run = _compiled(policy_fn, settings, chunk)
+    seed_key = jax.random.key(seed)
+    out = {m: np.zeros(e, np.float32) for m in METRICS}
+    num_chunks = -(-settings.max_steps // chunk)
+    traj = {k: [] for k in ("xy", "yaw", "pitch", "action")}
+    batches = [np.arange(i, min(i + b, e)) for i in range(0, e, b)]
+    bar = tqdm.tqdm(total=len(batches) * num_chunks * chunk, desc=desc, unit="step", disable=not progress,
+                    dynamic_ncols=True, leave=False)
+    for idx in batches:
+        padded = np.concatenate([idx, np.full(b - len(idx), idx[-1])]).astype(np.int32)
+        s = init(dataset, jnp.asarray(padded), seed_key)
+        parts = {"xy": [np.asarray(s.xy)[None]], "yaw": [np.asarray(s.yaw)[None]],
+                 "pitch": [np.asarray(s.pitch)[None]], "action": []}
+        for c in range(num_chunks):
+            s, (xy, yaw, pitch, action) = run(params, dataset, s, jnp.int32(c * chunk))
+            for k, v in zip(("xy", "yaw", "pitch", "action"), (xy, yaw, pitch, action)):
+                parts[k].append(np.asarray(v))
+            bar.update(chunk)
+            if bool(np.all(np.asarray(s.done))):
+                bar.update((num_chunks - c - 1) * chunk)
+                break
+        n = len(idx)
+        res = {m: np.asarray(s.result[m])[:n] for m in METRICS}
+        for m in METRICS:
+            out[m][idx] = res[m]
+        for k in traj:
+            traj[k].append(np.concatenate(parts[k])[:, :n])
+        if on_batch is not None:
+            on_batch(idx, res)
+    bar.close()
+    return EvalResult(out, _join_batches(traj))
+
+
+def _join_batches(traj: dict) -> dict:
+    """Concatenate per-batch trajectories along episodes, padding shorter ones with their last row."""
+    t = max(a.shape[0] for a in traj["action"])
+    def pad(a, n):
+        return np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], 0)]) if a.shape[0] < n else a
+    out = {k: np.concatenate([pad(a, t + 1) for a in traj[k]], 1) for k in ("xy", "yaw", "pitch")}
+    out["action"] = np.concatenate([np.concatenate([a, np.full((t - a.shape[0],) + a.shape[1:], STOP, a.dtype)])
+                                    for a in traj["action"]], 1)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Policies.
+
+
+def agent_policy(agent_cfg, clip_fn: Callable | None, deterministic: bool = False) -> Policy:
+    """A NavAgent (`psljax.networks`) as a Policy; params = (agent params, frozen CLIP image params
+    or None). Observations are prepared as in training (`psljax.ppo`) without augmentation; actions
+    are sampled from the policy's categorical (the reference code) or, deterministic, its argmax."""
+    from psljax import networks
+
+    agent = networks.NavAgent(agent_cfg)
+    inputs = agent_cfg.inputs
+
+    def act(params, obs, carry, keys):
+        agent_params, frozen = params
+        x = {"prev_action": obs["prev_action"][None], "first": obs["first"][None]}
+        for k in ("rgb", "goal_rgb"):
+            if k in inputs:
+                x[k] = (obs[k].astype(jnp.float32) / 255.0)[None]
+        if "goal" in inputs:
+            x["goal"] = obs["goal"][None]
+        if "z_s" in inputs:
+            x["z_s"] = clip_fn(frozen, obs["rgb"].astype(jnp.float32) / 255.0).astype(jnp.float32)[None]
+        carry, logits, _ = agent.apply(agent_params, x, carry)
+        logits = logits[0]
+        if deterministic:
+            return jnp.argmax(logits, -1).astype(jnp.int32), carry
+        return jax.vmap(jax.random.categorical)(keys, logits).astype(jnp.int32), carry
+
+    return Policy(agent.initial_carry, act)
+
+
+def _no_carry(b: int):
+    return jnp.zeros((b,), jnp.float32)
+
+
+def _random_act(params, obs, carry, keys):
+    return jax.vmap(lambda k: jax.random.randint(k, (), 0, NUM_ACTIONS))(keys).astype(jnp.int32), carry
+
+
+def _forward_act(params, obs, carry, keys):
+    return jnp.full(keys.shape, MOVE_FORWARD, jnp.int32), carry
+
+
+# Reference rows of the results table: uniform random actions, and MOVE_FORWARD only (never STOPs).
+RANDOM_POLICY = Policy(_no_carry, _random_act)
+FORWARD_POLICY = Policy(_no_carry, _forward_act)
+
+
+# ----------------------------------------------------------------------------------------------
+# Aggregation.
+
+
+def summarize(per_episode: dict, categories: list[str] | None = None) -> dict:
+    """Means over episodes: {'overall': {metric: mean}, 'per_category': {cat: {...}, ...}};
+    success, spl and soft_spl in percent, distance_to_goal in m, num_steps in actions."""
+    def mean(mask):
+        return {m: float(np.mean(per_episode[m][mask])) * (100.0 if m in PERCENT else 1.0) for m in METRICS} | \
+            {"episodes": int(mask.sum())}
+    n = len(per_episode["success"])
+    out = {"overall": mean(np.ones(n, bool))}
+    if categories is not None:
+        cats = np.asarray(categories)
+        out["per_category"] = {c: mean(cats == c) for c in sorted(set(categories))}
+    return out
+
+
+def over_seeds(summaries: list[dict]) -> dict:
+    """Mean and std (population, over seeds) of every value of per-seed `summarize` outputs."""
+    def combine(parts):
+        keys = parts[0].keys()
+        return {k: (combine([p[k] for p in parts]) if isinstance(parts[0][k], dict) else
+                    {"mean": float(np.mean([p[k] for p in parts])), "std": float(np.std([p[k] for p in parts]))})
+                for k in keys}
+    return combine(summaries)
+
+
+def markdown_table(task: str, goal_mode: str, rows: dict) -> str:
+    """The paper's layout: | Method | SR | SPL | (percent; mean ± std over seeds), plus SoftSPL."""
+    lines = [f"**{task}** (goal mode: {goal_mode})", "", "| Method | SR | SPL | SoftSPL | DTG (m) |",
+             "| --- | --- | --- | --- | --- |"]
+    for name, agg in rows.items():
+        o = agg["overall"]
+        cell = lambda m, f=".1f": f"{o[m]['mean']:{f}} ± {o[m]['std']:{f}}"  # noqa: E731
+        lines.append(f"| {name} | {cell('success')} | {cell('spl')} | {cell('soft_spl')} | "
+                     f"{cell('distance_to_goal', '.2f')} |")
+    return "\n".join(lines)
+
+
+def unit(x) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+
+
+def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, batch: int = 64) -> np.ndarray:
+    """Goal images (E, size, size, 3) float32 in [0, 1] of every episode's goal camera, rendered in
+    batches of one HFOV (the renderer compiles once per HFOV)."""
+    packed = stack_scenes(scenes)
+    hfov = np.asarray(ev.camera_hfov_deg)
+    e = len(hfov)
+    out = np.zeros((e, size, size, 3), np.float32)
+    for h in np.unique(hfov):
+        rows = np.flatnonzero(hfov == h)
+        for i in range(0, len(rows), batch):
+            r = rows[i:i + batch]
+            pad = np.concatenate([r, np.full(batch - len(r), r[-1])]) if len(rows) > batch else r
+            rgb, _ = render.render_batch(packed, ev.house[pad], ev.camera_position[pad], ev.camera_yaw[pad],
+                                         ev.camera_pitch[pad], height=size, width=size, hfov_deg=float(h))
+            out[r] = np.asarray(rgb)[:len(r)]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Runs: checkpoints, goals and datasets of a run made by train.py.
+
+DEFAULT_EPISODES = 24     # episodes of a dataset generated for a run without one
+DEFAULT_VAL_HOUSES = 4    # held-out val houses it is generated from
+
+
+class RunAgent(NamedTuple):
+    """A run's trained agent at one checkpoint: config (ConfigDict), agent_cfg (networks.AgentConfig),
+    clip (CLIPBundle), params = (agent params, frozen CLIP image params or None), step (the
+    checkpoint's update number) and env_steps = step * num_envs * rollout_len."""
+
+    run_dir: str
+    config: Any
+    agent_cfg: Any
+    clip: Any
+    params: Any
+    step: int
+    env_steps: int
+
+    def policy(self, deterministic: bool = False) -> Policy:
+        from psljax.clip import encode_image
+        return agent_policy(self.agent_cfg, lambda p, rgb: encode_image(self.clip, p, rgb), deterministic)
+
+
+def run_config(run_dir: str):
+    """The ConfigDict of `run_dir/config.json`; FileNotFoundError naming the folder if missing."""
+    import json
+
+    from ml_collections import ConfigDict
+    path = f"{run_dir}/config.json"
+    try:
+        with open(path) as f:
+            return ConfigDict(json.load(f))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"--run {run_dir}: no config.json (not a run directory made by train.py)") from None
+
+
+def checkpoint_steps(run_dir: str) -> list[int]:
+    """Saved checkpoint steps (updates) of a run, ascending; FileNotFoundError if there are none."""
+    from psljax import checkpoint
+    steps = sorted(checkpoint.manager(run_dir, keep=1_000_000).all_steps())
+    if not steps:
+        raise FileNotFoundError(f"{run_dir}: no checkpoint under {run_dir}/checkpoints")
+    return steps
+
+
+def best_file(run_dir: str, task: str, goal_mode: str) -> str:
+    return f"{run_dir}/eval/best-{task}-{goal_mode}.json"
+
+
+def resolve_checkpoint(run_dir: str, spec, task: str | None = None, goal_mode: str | None = None) -> int:
+    """'latest' (or None), 'best' (the sweep's pick for task and goal mode) or a step number."""
+    import json
+    import os
+    steps = checkpoint_steps(run_dir)
+    if spec in (None, "latest"):
+        return steps[-1]
+    if spec == "best":
+        path = best_file(run_dir, task, goal_mode)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"--checkpoint best: {path} does not exist; run the sweep first "
+                                    f"(python eval.py --run {run_dir} --task {task} --all-checkpoints)")
+        with open(path) as f:
+            spec = json.load(f)["step"]
+    try:
+        step = int(spec)
+    except (TypeError, ValueError):
+        raise ValueError(f"--checkpoint {spec!r}: expected a step number, 'best' or 'latest'") from None
+    if step not in steps:
+        raise ValueError(f"--checkpoint {step}: not among the run's checkpoints {steps}")
+    return step
+
+
+def load_agent(run_dir: str, step: int, clip=None) -> RunAgent:
+    """Restore the agent params of checkpoint `step` (not the optimiser or env state).
+
+    The architecture is the checkpoint's own config; its params must have the shapes that
+    architecture initialises (ValueError naming the first parameter that differs, e.g. a checkpoint
+    written by another architecture), and the run's config.json must agree with it on the
+    architecture-binding fields. Nothing is compiled."""
+    import orbax.checkpoint as ocp
+    from ml_collections import ConfigDict
+
+    from psljax import checkpoint, experiment, networks
+    config = run_config(run_dir)
+    _, saved = checkpoint.read_meta(run_dir, step)
+    diffs = checkpoint.config_mismatch(saved, config.to_dict())
+    if diffs:
+        raise ValueError(f"{run_dir} checkpoint {step} was written by another architecture than config.json: "
+                         + "; ".join(diffs))
+    config = ConfigDict(saved)
+    acfg = networks.agent_config(config.agent)
+    clip = clip if clip is not None else experiment.load_vlm(config)
+    size = int(config.env.image_size)
+    d = int(clip.embed_dim)
+    obs = networks.dummy_obs(acfg, 1, (size, size), d, d)
+    agent = networks.NavAgent(acfg)
+    abstract = jax.eval_shape(agent.init, jax.random.key(0), obs, agent.initial_carry(1))
+    mngr = checkpoint.manager(run_dir, keep=1_000_000)
+    raw = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    stored = _child(_child(raw, "learner", run_dir, step), "params", run_dir, step)
+    params = _match(stored, abstract, "params", run_dir, step)
+    frozen = clip.params["image"] if "z_s" in acfg.inputs else None
+    env_steps = int(step) * int(config.ppo.num_envs) * int(config.ppo.rollout_len)
+    return RunAgent(run_dir, config, acfg, clip, (params, frozen), int(step), env_steps)
+
+
+def _child(tree, name, run_dir, step):
+    value = tree.get(name) if isinstance(tree, dict) else getattr(tree, name, None)
+    if value is None:
+        raise ValueError(f"{run_dir} checkpoint {step}: no '{name}' in the saved state (not a train.py checkpoint)")
+    return value
+
+
+def _match(stored, abstract, path: str, run_dir, step):
+    """`stored` (restored dicts) shaped like `abstract` (flax params), checking keys and shapes."""
+    if isinstance(abstract, dict):
+        if not isinstance(stored, dict) or set(stored) != set(abstract):
+            have = sorted(stored) if isinstance(stored, dict) else type(stored).__name__
+            raise ValueError(f"{run_dir} checkpoint {step}: {path} holds {have}, this architecture needs "
+                             f"{sorted(abstract)} (a checkpoint of another architecture)")
+        return {k: _match(stored[k], abstract[k], f"{path}/{k}", run_dir, step) for k in abstract}
+    if tuple(np.shape(stored)) != tuple(abstract.shape):
+        raise ValueError(f"{run_dir} checkpoint {step}: {path} has shape {tuple(np.shape(stored))}, this "
+                         f"architecture needs {tuple(abstract.shape)} (a checkpoint of another architecture)")
+    return jnp.asarray(stored, abstract.dtype)
+
+
+def default_episodes(run_dir: str, task: str, config) -> str:
+    """The dataset a run is evaluated on when none is given: data/datasets/<kind>/val/val.json.gz if
+    it exists (relative to the working directory), else one generated once into
+    <run>/eval/datasets/<kind>/val.json.gz (DEFAULT_EPISODES episodes in DEFAULT_VAL_HOUSES
+    held-out val houses with the run's room count and geodesic range; scenes/ written beside)."""
+    import os
+
+    from envs.scene import house_seeds
+    from psljax import experiment
+    kind = TASKS[task][0]
+    shipped = os.path.join("data", "datasets", kind, "val", "val.json.gz")
+    if os.path.exists(shipped):
+        return shipped
+    path = os.path.join(run_dir, "eval", "datasets", kind, "val.json.gz")
+    if not os.path.exists(path):
+        scenes = [experiment.make_house(config, s) for s in house_seeds("val", DEFAULT_VAL_HOUSES)]
+        task_cfg = TaskConfig(min_geodesic=float(config.env.min_geodesic), max_geodesic=float(config.env.max_geodesic))
+        data = episodes_lib.generate_dataset(kind, scenes, DEFAULT_EPISODES, 0, task_cfg)
+        os.makedirs(os.path.join(os.path.dirname(path), "scenes"), exist_ok=True)
+        for s in scenes:
+            with open(os.path.join(os.path.dirname(path), "scenes", f"{s.seed}.json"), "w") as f:
+                f.write(s.to_json())
+        episodes_lib.write_dataset(path, data)
+    return path
+
+
+def support_bank(run: RunAgent, cache_dir: str = ".cache"):
+    """The run's support bank: support_bank.npz in the checkpoint folder or the run folder when
+    training saved one, else the bank of the run's goal-view store (the goal views training
+    showed, `support_bank_from_store`, lambda 0.8)."""
+    import os
+
+    from psljax import experiment
+    from psljax import support_bank as sb
+    for path in (os.path.join(run.run_dir, "checkpoints", str(run.step), sb.SUPPORT_BANK_FILE),
+                 os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)):
+        if os.path.exists(path):
+            return sb.load_support_bank(path, clip_id=run.clip.model_id)
+    c = run.config
+    scenes = [experiment.make_house(c, s) for s in experiment.parse_houses(c.env.houses)]
+    space = episodes_lib.build_episode_space(scenes, int(c.env.num_goals), int(c.env.goal_seed),
+                                             experiment.task_config(c))
+    store = experiment.goal_store(c, run.clip, space, cache_dir)
+    views = int(np.prod(store.embeddings.shape[:-1]))
+    return sb.support_bank_from_store(store, capacity=min(sb.DEFAULT_CAPACITY, views))
+
+
+def text_queries(run: RunAgent, task: str, eps: list[dict]) -> np.ndarray:
+    """(E, D) CLIP text queries z_T: ObjectNav prompts of the category, InstanceNav
+    (intrinsic bindings + extrinsic) / 2 (`psljax.text_queries`)."""
+    from psljax import text_queries as tq
+    encode = tq.clip_text_encoder(run.clip)
+    if TASKS[task][0] == "objectnav":
+        cats = sorted({ep["object_category"] for ep in eps})
+        table = dict(zip(cats, tq.object_text_query(encode, cats)))
+        return np.stack([table[ep["object_category"]] for ep in eps])
+    return np.stack([tq.instance_text_query(encode, ep["attribute_data"]["intrinsic_attributes"],
+                                            ep["attribute_data"]["extrinsic_attributes"]) for ep in eps])
+
+
+def goal_embeddings(run: RunAgent, task: str, goal_mode: str, eps: list[dict], scenes: list[Scene],
+                    ev: episodes_lib.EvalEpisodes, cache_dir: str = ".cache") -> np.ndarray:
+    """(E, D) L2-normalised goal embeddings of the episodes (module docstring)."""
+    from psljax import experiment
+    from psljax import support_bank as sb
+    from psljax.clip import encode_image
+    if TASKS[task][1] == "image":
+        images = goal_images(scenes, ev, int(run.config.store.image_size))
+        embed = jax.jit(lambda p, x: encode_image(run.clip, p, x))
+        return unit(np.concatenate([np.asarray(embed(run.clip.params["image"], images[i:i + 64]))
+                                    for i in range(0, len(images), 64)]))
+    query = text_queries(run, task, eps)
+    if goal_mode == "text":
+        return unit(query)
+    temperature = experiment.store_settings(run.config, run.clip).temperature
+    bank = support_bank(run, cache_dir)
+    return np.asarray(sb.retrieve_goal(bank, query, temperature, nearest=goal_mode == "nearest"))
+
+
+class Prepared(NamedTuple):
+    """Everything a task needs on a run, checked and built before compiling: the dataset file and
+    its episodes, scenes, device dataset, per-episode categories (None for ImageNav), settings."""
+
+    task: str
+    goal_mode: str
+    episodes_path: str
+    episodes: list
+    scenes: list
+    dataset: EvalDataset
+    categories: list | None
+    settings: EvalSettings
+
+
+def prepare(run: RunAgent, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
+            max_steps: int | None = None, cache_dir: str = ".cache") -> Prepared:
+    """Load, validate and build a task's evaluation on a run (errors name the file / episode /
+    field; nothing of the rollout is compiled)."""
+    from psljax import experiment
+    goal_mode = check_task(task, goal_mode)
+    if TASKS[task][1] == "text" and (run.clip.text_module is None or "text" not in run.clip.params):
+        raise ValueError(f"task {task} needs a text goal, but the run's VLM {run.clip.model_id!r} has no text tower")
+    if "goal_rgb" in run.agent_cfg.inputs and TASKS[task][1] == "text":
+        raise ValueError(f"agent.kind = {run.agent_cfg.kind!r} reads a goal image: it cannot serve the text task {task}")
+    path = episodes_path or default_episodes(run.run_dir, task, run.config)
+    eps = episodes_lib.load_episodes(path)
+    if not eps:
+        raise ValueError(f"{path}: no episodes")
+    kind = dataset_kind(eps)
+    if kind != TASKS[task][0]:
+        raise ValueError(f"{path} holds {kind} episodes; task {task} needs a {TASKS[task][0]} dataset")
+    scenes = episodes_lib.dataset_scenes(path, eps)
+    ev = episodes_lib.build_eval_episodes(eps, scenes)
+    goal = goal_embeddings(run, task, goal_mode, eps, scenes, ev, cache_dir)
+    goal_rgb = None
+    if "goal_rgb" in run.agent_cfg.inputs:
+        rgb = goal_images(scenes, ev, int(run.config.env.image_size))
+        goal_rgb = np.round(rgb * 255).astype(np.uint8)
+    settings = EvalSettings(max_steps=int(max_steps or run.config.env.max_steps), success_distance=success_distance(task),
+                            camera=experiment.camera_config(run.config))
+    data = build_dataset(scenes, ev, goal, goal_rgb)
+    check_dataset(run.agent_cfg.inputs, data, settings)
+    cats = [ep["object_category"] for ep in eps] if kind != "imagenav" else None
+    return Prepared(task, goal_mode, path, eps, scenes, data, cats, settings)
+
+
+# ----------------------------------------------------------------------------------------------
+# A run's evaluation report.
+
+BASELINES = {"random": RANDOM_POLICY, "forward": FORWARD_POLICY}
+
+
+def _episode_rows(method: str, seed: int, prep: Prepared, idx, res: dict) -> list[dict]:
+    rows = []
+    for j, i in enumerate(idx):
+        ep = prep.episodes[i]
+        row = {"method": method, "seed": seed, "episode_id": ep["episode_id"], "scene_id": ep["scene_id"]}
+        if prep.categories is not None:
+            row["category"] = prep.categories[i]
+        row.update({m: float(res[m][j]) for m in METRICS})
+        rows.append(row)
+    return rows
+
+
+def run_methods(prep: Prepared, methods: dict, *, seeds: int = 1, num_envs: int | None = None,
+                jsonl_path: str | None = None, progress: bool = True) -> tuple[dict, dict]:
+    """Evaluate methods {name: (Policy, params)} over `seeds` seeds (0 .. seeds-1) on prepared
+    episodes. Per-episode rows are appended to `jsonl_path` after every batch (a crash keeps them).
+    Returns ({name: over_seeds summary}, {(name, seed): EvalResult})."""
+    import json
+    if seeds < 1:
+        raise ValueError(f"--seeds {seeds}: must be >= 1")
+    if jsonl_path:
+        open(jsonl_path, "w").close()
+    summaries, results = {}, {}
+    for name, (policy, params) in methods.items():
+        per_seed = []
+        for seed in range(seeds):
+            def write(idx, res, name=name, seed=seed):
+                if jsonl_path:
+                    with open(jsonl_path, "a") as f:
+                        for row in _episode_rows(name, seed, prep, idx, res):
+                            f.write(json.dumps(row) + "\n")
+            r = evaluate(policy, params, prep.dataset, prep.settings, seed=seed, num_envs=num_envs,
+                         progress=progress, on_batch=write, desc=f"{name} seed {seed}")
+            results[(name, seed)] = r
+            per_seed.append(summarize(r.metrics, prep.categories))
+        summaries[name] = over_seeds(per_seed)
+    return summaries, results
+
+
+def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path: str | None = None,
+                 goal_mode: str | None = None, seeds: int = 1, num_envs: int | None = None,
+                 deterministic: bool = False, max_steps: int | None = None, videos: int = 0,
+                 baselines: bool = True, cache_dir: str = ".cache", progress: bool = True) -> dict:
+    """`python eval.py`: evaluate a run's checkpoint on a task (and the random / forward-only
+    reference rows on the same episodes); writes <run>/eval/<task>-<goal_mode>.json (summary and
+    per-episode metrics), .episodes.jsonl (incremental) and `videos` mp4/gif files. Returns the report."""
+    import json
+    import os
+    goal_mode = check_task(task, goal_mode)
+    step = resolve_checkpoint(run_dir, checkpoint, task, goal_mode)
+    run = load_agent(run_dir, step)
+    prep = prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
+                   cache_dir=cache_dir)
+    out_dir = os.path.join(run_dir, "eval")
+    os.makedirs(out_dir, exist_ok=True)
+    stem = os.path.join(out_dir, f"{task}-{goal_mode}")
+    name = str(run.agent_cfg.kind)
+    methods = {name: (run.policy(deterministic), run.params)}
+    if baselines:
+        methods.update({k: (p, None) for k, p in BASELINES.items()})
+    summaries, results = run_methods(prep, methods, seeds=seeds, num_envs=num_envs,
+                                     jsonl_path=stem + ".episodes.jsonl", progress=progress)
+    per_episode = [row for (m, seed), r in results.items()
+                   for row in _episode_rows(m, seed, prep, np.arange(prep.dataset.num_episodes), r.metrics)]
+    report = {"task": task, "goal_mode": goal_mode, "run": run_dir, "checkpoint": step, "env_steps": run.env_steps,
+              "episodes_file": prep.episodes_path, "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
+              "deterministic": deterministic, "max_steps": prep.settings.max_steps,
+              "success_distance": prep.settings.success_distance, "units": "success, spl, soft_spl in percent; "
+              "distance_to_goal in m; num_steps in actions; each value mean and std over seeds",
+              "methods": summaries, "episodes": per_episode}
+    report["table"] = markdown_table(task, goal_mode, summaries)
+    if videos:
+        from psljax import videos as videos_lib
+        report["videos"] = videos_lib.write_videos(prep, results[(name, 0)], min(videos, prep.dataset.num_episodes),
+                                                   os.path.join(out_dir, "videos", f"{task}-{goal_mode}"))
+    with open(stem + ".json", "w") as f:
+        json.dump(report, f, indent=1)
+    report["path"] = stem + ".json"
+    return report

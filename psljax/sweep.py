@@ -1,0 +1,110 @@
+"""Checkpoint sweep: evaluate every saved checkpoint of a run on one task's validation episodes
+and mark the best (highest SR, ties by SPL, then the later step), as the paper reports its best
+checkpoint.
+
+  python -m psljax.sweep --run RUN --task objectnav [--episodes FILE] [--goal-mode sei]
+  python eval.py --run RUN --task objectnav --all-checkpoints        # the same
+
+Writes RUN/eval/sweep-<task>-<goal_mode>.csv (step, env_steps, SR, SPL, SoftSPL, DTG, best),
+a PNG of SR and SPL against training steps, and RUN/eval/best-<task>-<goal_mode>.json, which
+`python eval.py --checkpoint best` reads. One compiled rollout serves every checkpoint (params
+are an argument of the jitted program).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+
+from psljax import evaluate as ev
+
+
+def best_row(rows: list[dict]) -> dict:
+    """The row with the highest success, then spl, then step."""
+    return max(rows, key=lambda r: (r["success"], r["spl"], r["step"]))
+
+
+def plot(rows: list[dict], path: str, title: str) -> None:
+    """SR and SPL (percent) against env steps, the best checkpoint marked; a PNG at `path`."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["env_steps"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    ax.plot(x, [r["success"] for r in rows], "o-", label="SR")
+    ax.plot(x, [r["spl"] for r in rows], "s-", label="SPL")
+    best = best_row(rows)
+    ax.axvline(best["env_steps"], color="grey", ls="--", lw=1, label=f"best (step {best['step']})")
+    ax.set_xlabel("training env steps")
+    ax.set_ylabel("percent")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def sweep(run_dir: str, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
+          seeds: int = 1, num_envs: int | None = None, deterministic: bool = False, max_steps: int | None = None,
+          cache_dir: str = ".cache", progress: bool = True) -> dict:
+    """Evaluate every checkpoint of `run_dir` on `task` (module docstring); returns
+    {rows, best, csv, png, best_file, table}."""
+    goal_mode = ev.check_task(task, goal_mode)
+    steps = ev.checkpoint_steps(run_dir)
+    first = ev.load_agent(run_dir, steps[0])
+    prep = ev.prepare(first, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
+                      cache_dir=cache_dir)
+    policy = first.policy(deterministic)
+    out_dir = os.path.join(run_dir, "eval")
+    os.makedirs(out_dir, exist_ok=True)
+    stem = os.path.join(out_dir, f"sweep-{task}-{goal_mode}")
+    rows = []
+    for step in steps:
+        run = first if step == steps[0] else ev.load_agent(run_dir, step, clip=first.clip)
+        summary, _ = ev.run_methods(prep, {"agent": (policy, run.params)}, seeds=seeds, num_envs=num_envs,
+                                    jsonl_path=f"{stem}-{step}.episodes.jsonl", progress=progress)
+        o = summary["agent"]["overall"]
+        rows.append({"step": step, "env_steps": run.env_steps,
+                     **{m: o[m]["mean"] for m in ("success", "spl", "soft_spl", "distance_to_goal")}})
+    best = best_row(rows)
+    for r in rows:
+        r["best"] = int(r is best)
+    with open(stem + ".csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    plot(rows, stem + ".png", f"{os.path.basename(os.path.normpath(run_dir))}: {task} ({goal_mode})")
+    best_path = ev.best_file(run_dir, task, goal_mode)
+    with open(best_path, "w") as f:
+        json.dump({"step": best["step"], "env_steps": best["env_steps"], "task": task, "goal_mode": goal_mode,
+                   "episodes_file": prep.episodes_path, "success": best["success"], "spl": best["spl"]}, f, indent=1)
+    lines = ["| step | env steps | SR | SPL | best |", "| --- | --- | --- | --- | --- |"]
+    lines += [f"| {r['step']} | {r['env_steps']} | {r['success']:.1f} | {r['spl']:.1f} | {'*' if r['best'] else ''} |"
+              for r in rows]
+    return {"rows": rows, "best": best, "csv": stem + ".csv", "png": stem + ".png", "best_file": best_path,
+            "table": "\n".join(lines)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--run", required=True)
+    p.add_argument("--task", required=True, choices=tuple(ev.TASKS))
+    p.add_argument("--episodes", default=None)
+    p.add_argument("--goal-mode", choices=ev.GOAL_MODES, default=None)
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--num-envs", type=int, default=None)
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--deterministic", action="store_true")
+    p.add_argument("--cache-dir", default=".cache")
+    args = p.parse_args(argv)
+    out = sweep(args.run, args.task, episodes_path=args.episodes, goal_mode=args.goal_mode, seeds=args.seeds,
+                num_envs=args.num_envs, deterministic=args.deterministic, max_steps=args.max_steps,
+                cache_dir=args.cache_dir)
+    print(out["table"])
+    print(f"wrote {out['csv']}, {out['png']}; best checkpoint {out['best']['step']} -> {out['best_file']}")
+
+
+if __name__ == "__main__":
+    main()
