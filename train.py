@@ -132,7 +132,7 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     import jax
     from tqdm import tqdm
 
-    from psljax import checkpoint, experiment, networks, ppo
+    from psljax import checkpoint, experiment, networks, ppo, support_bank
     from psljax.run_log import RunLog
 
     if config.distributed:
@@ -152,6 +152,11 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         f.write(config_json)
+    if config.support_bank.enabled and not resume:
+        bank = support_bank.support_bank_from_store(ex.store, threshold=float(config.support_bank.threshold),
+                                                    capacity=int(config.support_bank.capacity))
+        support_bank.save_support_bank(bank, os.path.join(run_dir, support_bank.SUPPORT_BANK_FILE))
+        print(f"support bank: {int(bank.count)} of {ex.store.embeddings[..., 0].size} goal views")
     print(f"run {run_dir}: {jax.device_count()} device(s) {jax.devices()[0].platform}, "
           f"{config.ppo.num_envs} envs, {trainer.steps_per_update} steps/update, set-up {time.time() - t0:.1f}s")
 
@@ -169,11 +174,13 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     print(f"compile {time.time() - t0:.1f}s")
 
     def save(r):
-        checkpoint.save(mngr, int(r.learner.update_step), r, config_json)
+        step = int(r.learner.update_step)
+        if mngr.latest_step() != step:
+            checkpoint.save(mngr, step, r, config_json)
 
     log = RunLog(run_dir, bool(config.log.tensorboard))
     total = int(config.total_steps)
-    done = float(runner.learner.env_steps)
+    done = int(runner.learner.update_step) * trainer.steps_per_update
     next_ckpt = (math.floor(done / config.log.checkpoint_every) + 1) * config.log.checkpoint_every
     bar = tqdm(total=total, initial=int(done), unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
     last, t_train = {}, time.time()
@@ -189,9 +196,9 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
                 raise FloatingPointError(f"non-finite loss at update {bad}; training stopped, the last good "
                                          f"checkpoint is kept in {run_dir}")
             for i in range(len(metrics["loss/loss"])):
-                last = dict(_row(metrics, i), sps=sps)
-                log.write(int(last["env_steps"]), last)
-            done = float(last["env_steps"])
+                last = dict(_row(metrics, i), sps=sps, env_steps=int(metrics["update_step"][i]) * trainer.steps_per_update)
+                log.write(last["env_steps"], last)
+            done = last["env_steps"]
             bar.update(int(done) - bar.n)
             bar.set_postfix(sps=f"{sps:.0f}", ret=f"{last['episode/return']:.2f}",
                             success=f"{last.get('episode/success', float('nan')):.2f}")
@@ -205,7 +212,7 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
         log.close()
     if not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(runner)):
         save(runner)
-    print(f"trained {done:.0f} steps in {time.time() - t_train:.1f}s; run dir {run_dir}")
+    print(f"trained {done} steps in {time.time() - t_train:.1f}s; run dir {run_dir}")
     return runner, last
 
 

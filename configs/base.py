@@ -2,7 +2,7 @@
 
 Every recipe starts from `base_config()` and overrides what it changes. Sections:
 agent (psljax.networks.AgentConfig), clip (the frozen VLM), env (houses, task, camera),
-store (goal-view selection, paper Eq. 1), ppo, augment, log.
+store (goal-view selection, paper Eq. 1), ppo, augment, support_bank, log.
 """
 from ml_collections import ConfigDict
 
@@ -52,6 +52,9 @@ def base_config() -> ConfigDict:
         updates_per_chunk=10,              # updates per compiled chunk (one host round trip)
     ))
     c.augment = ConfigDict(dict(enabled=True, jitter=0.3, pad=4))
+    # Support bank for semantic expansion inference (paper Eq. 3), built from the goal views that
+    # training shows and saved in the run directory (support_bank.npz) for eval.py.
+    c.support_bank = ConfigDict(dict(enabled=True, threshold=0.8, capacity=100_000))
     c.log = ConfigDict(dict(
         checkpoint_every=10_000_000,       # env steps (paper: every 10M)
         keep_checkpoints=5,

@@ -12,11 +12,12 @@ def get_config():
     c.total_steps = 200_000
     c.agent.update(encoder="resnet9", encoder_width=16, encoder_groups=8, encoder_size=32,
                    spm_hidden=(128,), spm_out=128, core_hidden=128, core_layers=1)
-    c.clip.update(name="tiny-rn", pretrained=None)
+    c.clip.update(name="tiny-vit", pretrained=None)
     c.env.update(houses="train:4", num_rooms=2, num_goals=8, image_size=32, max_steps=64,
                  min_geodesic=1.0, max_geodesic=3.0)
     c.store.update(num_yaws=8, num_keep=4, image_size=32)
     c.ppo.update(num_envs=16, rollout_len=32, epochs=2, num_minibatches=2, lr=1e-3, max_grad_norm=0.5,
                  updates_per_chunk=5)
+    c.support_bank.capacity = 10_000
     c.log.update(checkpoint_every=50_000, keep_checkpoints=2)
     return c

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -19,9 +20,11 @@ from envs.scene import generate_house, house_seeds
 from psljax import goal_store as gs
 from psljax.clip import CLIP_LOADERS, bundle_from_torch, encode_image, load_clip, register_clip_loader
 
-# A miniature random-weight CLIP (ModifiedResNet image tower, 32-d), for CPU recipes and tests:
-# no download, builds in a second. Its embeddings carry no semantics.
-TINY_CLIP_CONFIG = {"embed_dim": 32, "vision_cfg": {"layers": [1, 1, 1, 1], "width": 8, "head_width": 16,
+# A miniature random-weight CLIP (2-layer ViT image tower at 32 px, 32-d), for CPU recipes and
+# tests: no download, builds in a second. Its embeddings are random image features: they tell
+# views apart (enough for ImageNav's view matching; a random ResNet tower's do not, its attention
+# pool output hardly depends on the image) but carry no semantics.
+TINY_CLIP_CONFIG = {"embed_dim": 32, "vision_cfg": {"layers": 2, "width": 64, "patch_size": 8, "head_width": 32,
                                                     "image_size": 32},
                     "text_cfg": {"context_length": 16, "width": 32, "heads": 2, "layers": 1}}
 
@@ -31,14 +34,14 @@ def _tiny_clip(pretrained=None, seed: int = 0, dtype=jnp.float32):
     import torch
 
     if pretrained is not None:
-        raise ValueError(f"clip.pretrained = {pretrained!r}: the 'tiny-rn' CLIP has random weights only (None)")
+        raise ValueError(f"clip.pretrained = {pretrained!r}: the 'tiny-vit' CLIP has random weights only (None)")
     torch.manual_seed(seed)
     model = open_clip.CLIP(**TINY_CLIP_CONFIG).eval()
-    return bundle_from_torch(model, TINY_CLIP_CONFIG, f"tiny-rn/random-seed{seed}", tokenizer_name="RN50", dtype=dtype)
+    return bundle_from_torch(model, TINY_CLIP_CONFIG, f"tiny-vit/random-seed{seed}", tokenizer_name="RN50", dtype=dtype)
 
 
-if "tiny-rn" not in CLIP_LOADERS:
-    register_clip_loader("tiny-rn", _tiny_clip)
+if "tiny-vit" not in CLIP_LOADERS:
+    register_clip_loader("tiny-vit", _tiny_clip)
 
 
 class Experiment(NamedTuple):
@@ -86,28 +89,38 @@ def store_settings(config, clip) -> gs.StoreSettings:
                             gvs=bool(s.gvs), goal_seed=int(config.env.goal_seed))
 
 
-def goal_store(config, clip, seeds: list, cache_dir: str) -> gs.GoalViewStore:
-    """config.env.goal_store if set (checked against the CLIP model and store settings), else the
-    store built (once, resumably) under cache_dir for these houses and settings."""
+def goal_store(config, clip, space, cache_dir: str) -> gs.GoalViewStore:
+    """config.env.goal_store if set (checked against the CLIP model, store settings, houses and goal
+    points of the episode space), else the store built (once, resumably) under cache_dir for these
+    houses and settings; a cached store whose goal points no longer match is rebuilt."""
     settings = store_settings(config, clip)
+    seeds = [int(x) for x in np.asarray(space.seed)]
     path = config.env.goal_store
     if path:
         if not os.path.exists(path):
             raise FileNotFoundError(f"env.goal_store = {path!r}: no such file (build one with "
                                     f"`python -m psljax.goal_store build`, or set it to '' to build it here)")
         store = gs.load_goal_store(path, clip_id=clip.model_id, settings=settings)
-    else:
-        key = json.dumps([settings.to_json(), list(seeds), int(config.env.num_goals), int(config.env.num_rooms)])
-        tag = hashlib.sha256(key.encode()).hexdigest()[:16]
-        path = os.path.join(cache_dir, f"store-{tag}.npz")
+        if store.house_seeds.tolist() != seeds:
+            raise ValueError(f"env.goal_store {path}: houses {store.house_seeds.tolist()[:8]}... are not env.houses "
+                             f"{config.env.houses!r} ({seeds[:8]}...)")
+        store.goal_views(space)  # raises naming the house whose goal points differ
+        return store
+    key = json.dumps([settings.to_json(), seeds, int(config.env.num_goals), int(config.env.num_rooms)])
+    path = os.path.join(cache_dir, f"store-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
+    for attempt in range(2):
         if not os.path.exists(path):
             gs.build_store(seeds, clip, settings, path, num_goals=int(config.env.num_goals),
                            make_scene=lambda s: make_house(config, s))
         store = gs.load_goal_store(path, clip_id=clip.model_id, settings=settings)
-    if store.house_seeds.tolist() != list(seeds):
-        raise ValueError(f"env.goal_store {path}: houses {store.house_seeds.tolist()[:8]}... are not env.houses "
-                         f"{config.env.houses!r} ({list(seeds)[:8]}...)")
-    return store
+        try:
+            store.goal_views(space)
+            return store
+        except ValueError:
+            if attempt:
+                raise
+            os.remove(path)  # stale cache (the houses' goal pools changed): rebuild it
+            shutil.rmtree(path + ".shards", ignore_errors=True)
 
 
 def make_house(config, seed: int):
@@ -119,10 +132,10 @@ def build(config, cache_dir: str = ".cache") -> Experiment:
     """CLIP, houses, goal-view store and NavEnv for `config` (host work; nothing is compiled)."""
     seeds = parse_houses(config.env.houses)
     clip = load_vlm(config)
-    store = goal_store(config, clip, seeds, cache_dir)
     task = task_config(config)
     houses = nav_env.build_houses([make_house(config, s) for s in seeds], int(config.env.num_goals),
                                   seed=int(config.env.goal_seed), task=task)
+    store = goal_store(config, clip, houses.space, cache_dir)
     env = nav_env.NavEnv(houses, store.goal_views(houses.space), reward_type=config.env.reward_type, task=task,
                          agent=AgentConfig(), camera=camera_config(config), goal_rgb=bool(config.env.goal_rgb))
     clip_fn = lambda params, rgb: encode_image(clip, params, rgb)  # noqa: E731

@@ -117,8 +117,7 @@ class Learner:
     params: Any
     opt_state: Any
     key: jax.Array
-    update_step: jax.Array   # int32 ()
-    env_steps: jax.Array     # float32 (), env steps consumed so far (float: exceeds int32 range)
+    update_step: jax.Array   # int32 (); env steps consumed = update_step * Trainer.steps_per_update
 
 
 @flax.struct.dataclass
@@ -153,9 +152,11 @@ class Transition(NamedTuple):
 
 class Trainer(NamedTuple):
     agent: networks.NavAgent
-    init: Callable
-    update_chunk: Callable
-    train: Callable
+    init: Callable           # jitted (key, frozen) -> Runner
+    update_chunk: Callable   # jitted (Runner, frozen) -> (Runner, metrics (K,))
+    train: Callable          # pure (key, frozen) -> (Runner, metrics (num_updates,))
+    collect: Callable        # pure (params, frozen, Actors, key) -> (Actors, Transition, adv, returns, stats)
+    loss: Callable           # pure (params, carry0, Transition, adv, returns) -> (loss, aux)
     steps_per_update: int
     num_updates: int
     shardings: Any
@@ -233,8 +234,8 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
 
     # One env state's shapes, traced without compiling, to check the observation contract.
     state_shape = jax.eval_shape(env.reset, jax.random.key(0))
-    env_keys = tuple(k for k in ("rgb", "goal", "goal_rgb") if k in acfg.inputs or (k == "rgb" and "z_s" in acfg.inputs))
-    missing = sorted(set(env_keys) - set(state_shape.obs))
+    env_keys = tuple(k for k in ("rgb", "goal", "goal_rgb") if k in acfg.inputs)  # stored per step
+    missing = sorted((set(env_keys) | ({"rgb"} if "z_s" in acfg.inputs else set())) - set(state_shape.obs))
     if missing:
         raise ValueError(f"agent.kind = {acfg.kind!r} needs observation keys {missing}; the env "
                          f"provides {sorted(state_shape.obs)}")
@@ -284,8 +285,11 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         obs = observe(frozen, actors.env_state.obs, actors.prev_action, actors.first)
         inputs = agent_inputs(jax.tree.map(lambda a: a[None], obs),
                               jax.random.key_data(jax.random.split(k_par, n))[None])
-        params = agent.init(k_par, inputs, actors.carry)
-        learner = Learner(params, tx.init(params), k_run, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32))
+        # Parameters drawn with an RBG key: XLA compiles RngBitGenerator ~5x faster than one
+        # threefry program per initialiser (33 s -> 7 s for a ResNet-9 on CPU).
+        rbg = jax.random.wrap_key_data(jnp.tile(jax.random.key_data(k_par), 2), impl="rbg")
+        params = agent.init(rbg, inputs, actors.carry)
+        learner = Learner(params, tx.init(params), k_run, jnp.zeros((), jnp.int32))
         return Runner(learner, actors)
 
     def rollout(params, frozen, actors: Actors, key):
@@ -315,16 +319,23 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
-    def update(runner: Runner, frozen):
-        lr: Learner = runner.learner
-        key, k_roll, k_last, k_epochs = jax.random.split(lr.key, 4)
-        carry0 = runner.actors.carry
-        actors, traj, stats = rollout(lr.params, frozen, runner.actors, k_roll)
-        last_value = act(lr.params, frozen, actors, k_last)[4]
+    def collect(params, frozen, actors: Actors, key):
+        """Rollout and GAE: (actors after, Transition (T, N), advantages, returns, episode stats)."""
+        k_roll, k_last = jax.random.split(key)
+        actors, traj, stats = rollout(params, frozen, actors, k_roll)
+        last_value = act(params, frozen, actors, k_last)[4]
+        # NavEnv keeps no terminal observation: a truncated step bootstraps from its own V(s_t).
         adv, target = gae(traj.reward, traj.value, traj.done, traj.truncation, traj.value, last_value,
                           p.gamma, p.gae_lambda)
         if p.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        return actors, traj, adv, target, stats
+
+    def update(runner: Runner, frozen):
+        lr: Learner = runner.learner
+        key, k_collect, k_epochs = jax.random.split(lr.key, 3)
+        carry0 = runner.actors.carry
+        actors, traj, adv, target, stats = collect(lr.params, frozen, runner.actors, k_collect)
 
         def epoch(c, k):
             def minibatch(c, idx):
@@ -341,11 +352,11 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
 
         (params, opt_state), losses = jax.lax.scan(epoch, (lr.params, lr.opt_state),
                                                    jax.random.split(k_epochs, p.epochs))
-        learner = Learner(params, opt_state, key, lr.update_step + 1, lr.env_steps + steps_per_update)
+        learner = Learner(params, opt_state, key, lr.update_step + 1)
         metrics = {f"loss/{k}": jnp.mean(v) for k, v in losses.items()}
         metrics.update(stats)
         metrics.update({"value_mean": traj.value.mean(), "reward_mean": traj.reward.mean(),
-                        "env_steps": learner.env_steps, "update_step": learner.update_step})
+                        "update_step": learner.update_step})
         return Runner(learner, actors), metrics
 
     # A pytree prefix: every learner leaf replicated, every per-env leaf split over 'data'.
@@ -360,4 +371,5 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     update_chunk = jax.jit(chunk, in_shardings=(runner_sharding, replicated),
                            out_shardings=(runner_sharding, replicated), donate_argnums=0)
     init_jit = jax.jit(init, out_shardings=runner_sharding)
-    return Trainer(agent, init_jit, update_chunk, train, steps_per_update, num_updates, runner_sharding)
+    return Trainer(agent, init_jit, update_chunk, train, collect, loss_fn, steps_per_update, num_updates,
+                   runner_sharding)
