@@ -1,8 +1,10 @@
 """Environment throughput: `python -m envs.bench --num-envs N --size 64 128 --house-primitives 150`.
 
-Prints env-steps/s for (a) motion and collision alone (MJX, random actions), (b) rendering alone
-(RGB-D at random poses), (c) the full `NavEnv.step_batch` with rendering and automatic resets
-(and, with --vmapped-step, `jax.vmap(NavEnv.step)`), for each image size, plus the device, the houses' primitive and proxy counts and compile times.
+Prints env-steps/s for (a) motion and collision alone (MJX, random actions) and the whole step
+without rendering (motion, reward, metrics, episode resets), (b) rendering alone (RGB-D at the
+envs' poses, turning), (c) the full `NavEnv.step_batch` with rendering and automatic resets (and,
+with --vmapped-step, `jax.vmap(NavEnv.step)`), for each image size, plus the device, the houses'
+primitive and proxy counts and compile times.
 Every figure is the best of `--repeats` runs of a jitted `lax.scan` over `--steps` steps (so the
 host is out of the loop). `--out file.json` also writes the figures. Runs unchanged on GPU.
 """
@@ -75,11 +77,13 @@ def bench_render(env: NavEnv, states, steps: int, repeats: int, size: int) -> di
     return {"compile_s": compile_s, "steps_per_s": house.shape[0] * steps / run_s}
 
 
-def bench_step(env: NavEnv, states, steps: int, repeats: int, batched: bool = True) -> dict:
-    """(c) the full step (motion, collision, reward, metrics, auto-reset, rendering): `step_batch`
-    (one renderer call per batch), or `jax.vmap(step)` when not `batched`."""
+def bench_step(env: NavEnv, states, steps: int, repeats: int, mode: str = "batch") -> dict:
+    """(c) the full step (motion, collision, reward, metrics, auto-reset, rendering): mode 'batch'
+    = `step_batch` (one renderer call per batch), 'vmap' = `jax.vmap(step)`, 'logic' = everything
+    but rendering (the state transition `step_batch` renders after)."""
     def run(env, states, key):
-        step = env.step_batch if batched else jax.vmap(env.step)
+        step = {"batch": env.step_batch, "vmap": jax.vmap(env.step),
+                "logic": lambda s, a: jax.vmap(env._advance)(s, a).replace(obs=s.obs)}[mode]
 
         def body(s, k):
             actions = jax.random.randint(k, s.reward.shape, 0, NUM_ACTIONS)
@@ -136,10 +140,11 @@ def main(argv=None) -> dict:
         states = jax.jit(NavEnv.reset_batch)(env, jax.random.split(jax.random.key(0), args.num_envs))
         if i == 0:
             row("(a) motion + collision", None, bench_physics(env, states, args.steps, args.repeats))
+            row("(a) step without render", None, bench_step(env, states, args.steps, args.repeats, "logic"))
         row("(b) render rgb-d", size, bench_render(env, states, args.steps, args.repeats, size))
         row("(c) full step_batch", size, bench_step(env, states, args.steps, args.repeats))
         if args.vmapped_step:
-            row("(c) full vmap(step)", size, bench_step(env, states, args.steps, args.repeats, batched=False))
+            row("(c) full vmap(step)", size, bench_step(env, states, args.steps, args.repeats, "vmap"))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(figures, f, indent=1)

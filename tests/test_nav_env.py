@@ -209,3 +209,17 @@ def test_bad_inputs_name_the_field(world):
     with pytest.raises(ValueError, match="house 1 goal 2"):
         NavEnv(env.houses, gv.replace(valid=valid))
     assert isinstance(gv, GoalViews)
+
+
+def test_goal_rgb_flag_and_brax_wrapper_shapes(world):
+    """Traced, not compiled: the goal_rgb observation and brax's VmapWrapper composition."""
+    from brax.envs.wrappers.training import VmapWrapper
+
+    env = world["env"]
+    with_goal = NavEnv(env.houses, world["gv"], task=TASK, camera=env.camera, goal_rgb=True)
+    s = jax.eval_shape(with_goal.reset, jax.random.key(0))
+    assert s.obs["goal_rgb"].shape == (SIZE, SIZE, 3) and s.obs["goal_rgb"].dtype == jnp.uint8
+    assert {k: v.shape for k, v in s.obs.items()} == with_goal.observation_size
+    batched = jax.eval_shape(VmapWrapper(env, batch_size=N).reset, jax.random.key(0))
+    assert batched.obs["rgb"].shape == (N, SIZE, SIZE, 3) and batched.done.shape == (N,)
+    assert env.action_size == 6
