@@ -17,8 +17,8 @@ Episode handling lives inside `step`, so one render per step suffices:
   already those of a freshly sampled episode (new house, start and goal). brax's own
   AutoResetWrapper does not fit: it replays one stored first state per environment forever, and
   rendering a fresh episode's observation after the step would cost a second render per step.
-  The terminal observation is not kept (PPO bootstraps truncated steps from the reset obs, as
-  brax's PPO does).
+  The terminal observation is not kept: a trainer bootstraps a truncated step from what it has
+  (e.g. the value of the step's own observation).
 - `metrics` hold habitat's running measures after each step (success, spl, soft_spl,
   distance_to_goal, num_steps, collisions) and the step's reward terms (`reward/<term>`); on a
   step with `done` they are the finished episode's result: average them over done steps.
