@@ -5,8 +5,9 @@ Camera model (DESIGN.md): pixel (r, c), row 0 at the top, casts the ray p(t) = o
     d = forward + u * right + v * up,  u = (2 (c + 0.5) / W - 1) tan(hfov / 2),
                                        v = (1 - 2 (r + 0.5) / H) tan(hfov / 2) H / W,
 forward = (cos(pitch) cos(yaw), cos(pitch) sin(yaw), sin(pitch)), right = (sin(yaw), -cos(yaw), 0),
-up = right x forward (world-up when pitch = 0; DESIGN.md's `forward x right` points down). Because d has forward component 1, the ray parameter t of a hit IS its
-z-depth (distance along the optical axis), and the Euclidean ray length is t * |d|.
+up = right x forward (world up at pitch 0; DESIGN.md's `forward x right` would point down).
+Because d has forward component 1, the ray parameter t of a hit IS its z-depth (distance along
+the optical axis); the Euclidean ray length is t * |d|.
 
 Hit rule: a pixel sees the nearest surface crossing with 1e-4 m < t <= max_depth (t = z-depth).
 Every primitive is convex, so a ray meets it in one interval [t_in, t_out]; the crossing is t_in,
@@ -14,16 +15,20 @@ or t_out when the camera is inside (t_in <= 0 < t_out), as `mujoco.mj_ray` does.
 max_depth is a miss: depth = max_depth, primitive id -1, rgb = BACKGROUND. Floor (z = 0) and
 ceiling (z = ceiling_height) are seen from between them; their primitive id is -1 too.
 
-Two passes per frame: (1) depth pass: nearest t and primitive index per ray (the only part whose
-cost grows with the number of primitives); (2) shading: gather the winner's parameters, normal,
-procedural material texture and Lambert + ambient + headlight lighting, once per pixel.
+Two passes per frame: (1) depth pass: the nearest hit's primitive per ray, as one integer min
+over hit keys (float bits of t with the primitive index in the low bits; `_hit_key`), then the
+exact t of that one primitive; (2) shading, once per pixel: the winner's parameters, normal,
+procedural material texture, Lambert + ambient + headlight lighting.
 The depth pass has three strategies, all exact (tests check they agree):
   "brute"  every ray against every primitive, one fused min over P;
   "scan"   the same in chunks of `chunk` primitives with a running minimum (bounded memory);
-  "cull"   per camera, the image is cut into tiles; each tile's frustum (4 side planes + far
-           plane at max_depth) is tested against every primitive's oriented bounding box and the
-           first K survivors are the tile's candidates, so each ray tests K primitives, not P.
-           If any tile of the batch has more than K survivors, the batch falls back to "brute".
+  "cull"   (default) each image is cut into tiles; a primitive survives a tile if its oriented
+           bounding box meets the tile's frustum and is not behind the tile's occluder (one box
+           face, the floor or the ceiling that all four corner rays of the tile meet); the
+           survivors of all tiles of the batch are cut into chunks of k and processed as one
+           balanced work list (`_nearest_worklist`), so the cost follows the batch's total
+           number of survivors. A batch whose work list would exceed `budget` chunks per tile
+           on average falls back to "brute".
 """
 from __future__ import annotations
 
@@ -31,13 +36,12 @@ import argparse
 import functools
 import math
 import time
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.scene import BOX, CAPSULE, CYLINDER, MATERIALS, SPHERE, PackedScene, Scene, pack_scene
+from envs.scene import BOX, CYLINDER, MATERIALS, PackedScene, Scene, pack_scene
 
 T_MIN = 1e-4                                   # m; crossings nearer than this are ignored
 CEILING_COLOR = (0.93, 0.92, 0.88)
@@ -553,7 +557,7 @@ def _run(packed, scene_idx, position, yaw, pitch, *, shade, return_ids, height, 
 
 def render_batch(packed: PackedScene, scene_idx, position, yaw, pitch, *, height: int, width: int,
                  hfov_deg: float, max_depth: float = 10.0, return_ids: bool = False, method: str = "cull",
-                 tile: int = 8, k: int = 8, chunk: int = 32, budget: float = 2.0):
+                 tile: int = 8, k: int = 8, chunk: int = 32, budget: float = 1.5):
     """Render B cameras in S stacked scenes (`envs.scene.stack_scenes`, leading axis S).
 
     scene_idx (B,) int: which scene each camera sees; position (B, 3) camera centres (m);
@@ -573,12 +577,26 @@ def render_batch(packed: PackedScene, scene_idx, position, yaw, pitch, *, height
 
 def render_depth_batch(packed: PackedScene, scene_idx, position, yaw, pitch, *, height: int, width: int,
                        hfov_deg: float, max_depth: float = 10.0, return_ids: bool = False,
-                       method: str = "cull", tile: int = 8, k: int = 8, chunk: int = 32, budget: float = 2.0):
+                       method: str = "cull", tile: int = 8, k: int = 8, chunk: int = 32, budget: float = 1.5):
     """As `render_batch` without shading: depth (B, H, W) [, prim_id (B, H, W)]."""
     out = _run(packed, scene_idx, position, yaw, pitch, shade=False, return_ids=return_ids, height=height,
                width=width, hfov_deg=hfov_deg, max_depth=max_depth, method=method, tile=tile, k=k, chunk=chunk,
                budget=budget)
     return out if return_ids else out[0]
+
+
+@functools.partial(jax.jit, static_argnames=("height", "width", "hfov_deg", "max_depth", "tile", "k"))
+def cull_work(packed: PackedScene, scene_idx, position, yaw, pitch, *, height: int, width: int, hfov_deg: float,
+              max_depth: float = 10.0, tile: int = 8, k: int = 8):
+    """Work the "cull" strategy needs for these cameras (arguments as `render_batch`): mean work
+    chunks per tile (the batch falls back to "brute" when this exceeds `budget`) and mean
+    surviving primitives per tile."""
+    scenes = jax.tree.map(lambda x: jnp.asarray(x)[scene_idx], packed)
+    pf = jax.vmap(_prim_frame)(scenes, position)
+    survivors = functools.partial(_tile_survivors, height=height, width=width, hfov_deg=hfov_deg,
+                                  max_depth=max_depth, tile=tile)
+    count = jax.vmap(survivors)(scenes, pf, position, yaw, pitch).sum(-1)
+    return ((count + k - 1) // k).mean(), count.mean()
 
 
 def _as_batch_of_one(scene: Scene | PackedScene) -> PackedScene:
@@ -638,7 +656,7 @@ def _bench_cameras(scenes: list[Scene], num_envs: int, seed: int = 0):
 
 
 def bench(num_envs=(64,), sizes=(32, 64), methods=METHODS, depth_only=(False, True), num_houses: int = 4,
-          repeats: int = 5, hfov_deg: float = 79.0, k: int = 8, tile: int = 8, chunk: int = 32, budget: float = 2.0,
+          repeats: int = 5, hfov_deg: float = 79.0, k: int = 8, tile: int = 8, chunk: int = 32, budget: float = 1.5,
           seed: int = 0):
     """Time render_batch / render_depth_batch on generated houses; prints one row per setting and
     returns the rows (dicts: method, shade, B, size, P, compile_s, frames_per_s, rays_per_s)."""
@@ -655,6 +673,10 @@ def bench(num_envs=(64,), sizes=(32, 64), methods=METHODS, depth_only=(False, Tr
     for b in num_envs:
         cams = jax.device_put(_bench_cameras(scenes, b, seed))
         for size in sizes:
+            chunks, survivors = cull_work(packed, *cams, height=size, width=size, hfov_deg=hfov_deg, tile=tile, k=k)
+            print(f"  B = {b}, {size}x{size}: cull needs {float(chunks):.2f} chunks/tile (budget {budget}"
+                  f"{'; OVER: cull rows run brute force' if chunks > budget else ''}), "
+                  f"{float(survivors):.1f} primitives/tile")
             for method in methods:
                 for d_only in depth_only:
                     fn = functools.partial(render_depth_batch if d_only else render_batch, height=size,
@@ -686,7 +708,7 @@ def main(argv=None) -> None:
     ap.add_argument("--houses", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--k", type=int, default=8)
-    ap.add_argument("--budget", type=float, default=2.0)
+    ap.add_argument("--budget", type=float, default=1.5)
     ap.add_argument("--tile", type=int, default=8)
     ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--rgb-only", action="store_true", help="skip the depth-only rows")
