@@ -237,11 +237,12 @@ def _tile_shape(height: int, width: int, tile: int) -> tuple[int, int]:
 def _tile_survivors(packed: PackedScene, pf: dict, origin, yaw, pitch, *, height, width, hfov_deg, max_depth,
                      tile):
     """Frustum and occlusion cull of one camera: mask (T, P) of the primitives that may be seen
-    in each image tile (th x tw pixels, tiles row-major). A primitive survives a tile if its oriented bounding box is not entirely
-    outside one of the tile's four side planes, and its nearest z-depth is not beyond the tile's
-    occlusion depth: max_depth, or, if the tile's four corner rays all enter the same face of one
-    box (or all meet the floor, or all the ceiling), the farthest of those four hits; every ray of
-    the tile crosses that convex face within the corners' hull, so nothing farther is visible."""
+    in each image tile (th x tw pixels, tiles row-major). A primitive survives a tile if its
+    oriented bounding box is not entirely outside one of the tile's four side planes, and its
+    nearest z-depth is not beyond the tile's occlusion depth: max_depth, or, if the tile's four
+    corner rays all enter the same face of one box (or all meet the floor, or all the ceiling),
+    the farthest of those four hits; every ray of the tile crosses that convex face within the
+    corners' hull, so nothing farther is visible."""
     th, tw = _tile_shape(height, width, tile)
     f, r, up = camera_basis(yaw, pitch)
     tx = math.tan(math.radians(hfov_deg) / 2)
@@ -668,7 +669,8 @@ def bench(num_envs=(64,), sizes=(32, 64), methods=METHODS, depth_only=(False, Tr
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); {num_houses} houses, P = {p} "
           f"(mean {np.mean([len(s.primitives) for s in scenes]):.0f} real); k = {k}, tile = {tile}, "
           f"budget = {budget}, chunk = {chunk}")
-    print(f"{'method':>6} {'out':>5} {'B':>6} {'size':>5} {'compile s':>9} {'ms/batch':>9} {'frames/s':>11} {'Mrays/s':>9}")
+    print(f"{'method':>6} {'out':>5} {'B':>6} {'size':>5} {'compile s':>9} {'ms/batch':>9} {'frames/s':>11} "
+          f"{'Mrays/s':>9}")
     rows = []
     for b in num_envs:
         cams = jax.device_put(_bench_cameras(scenes, b, seed))
