@@ -322,9 +322,13 @@ def _nearest_worklist(pf, yaw, pitch, mask, *, height, width, hfov_deg, max_dept
     tile_of = jax.lax.cummax(jnp.zeros((n_work,), jnp.int32).at[chunk_start].max(tile_ids, mode="drop"))
     rank = (jnp.arange(n_work, dtype=jnp.int32) - chunk_start[tile_of])[:, None] * k + jnp.arange(k)
     valid = rank < count[tile_of][:, None]                                   # (W, k)
-    flat = jnp.nonzero(mask.reshape(-1), size=n_work * k, fill_value=0)[0].astype(jnp.int32)
-    entry = flat[jnp.minimum(cand_start[tile_of][:, None] + rank, n_work * k - 1)]
-    prim, cam = entry % p, tile_of // t
+    # All tiles' survivors in one list, tile after tile (tile i's from cand_start[i] on).
+    n_list = n_work * k
+    slot = jnp.where(mask, cand_start.reshape(b, t, 1) + jnp.cumsum(mask, -1, dtype=jnp.int32) - 1, n_list)
+    survivors = jnp.zeros((n_list,), jnp.int32).at[slot.reshape(-1)].set(
+        jnp.broadcast_to(jnp.arange(p, dtype=jnp.int32), mask.shape).reshape(-1), mode="drop")
+    prim = survivors[jnp.minimum(cand_start[tile_of][:, None] + rank, n_list - 1)]
+    cam = tile_of // t
     pc = jax.tree.map(lambda x: x[cam[:, None], prim][:, None, :], pf)       # (W, 1, k)
     pc["kind"] = jnp.where(valid[:, None, :], pc["kind"], -1)
 
