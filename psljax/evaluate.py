@@ -147,8 +147,13 @@ def build_dataset(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, goal, goal
     goal = jnp.asarray(goal, jnp.float32)
     if goal.ndim != 2 or goal.shape[0] != ev.house.shape[0]:
         raise ValueError(f"goal embeddings have shape {goal.shape}: expected ({ev.house.shape[0]}, D)")
-    return EvalDataset(packed=stack_scenes(scenes), geoms=physics.build_world_geoms(scenes, max_geoms, agent),
-                       episodes=ev, goal=goal, goal_rgb=None if goal_rgb is None else jnp.asarray(goal_rgb))
+    # Distance fields padded to a power of two (>= 8): datasets of one house set share a program.
+    f = ev.goal_field.shape[0]
+    padded = jnp.zeros((max(8, 1 << (f - 1).bit_length()),) + ev.goal_field.shape[1:], ev.goal_field.dtype)
+    ev = ev.replace(goal_field=padded.at[:f].set(ev.goal_field))
+    return jax.tree.map(jnp.asarray, EvalDataset(
+        packed=stack_scenes(scenes), geoms=physics.build_world_geoms(scenes, max_geoms, agent), episodes=ev,
+        goal=goal, goal_rgb=None if goal_rgb is None else jnp.asarray(goal_rgb)))
 
 
 def _where(cond, new, old):
@@ -399,7 +404,7 @@ def unit(x) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
-def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, batch: int = 64) -> np.ndarray:
+def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, batch: int = 16) -> np.ndarray:
     """Goal images (E, size, size, 3) float32 in [0, 1] of every episode's goal camera, rendered in
     batches of one HFOV (the renderer compiles once per HFOV)."""
     packed = stack_scenes(scenes)
@@ -410,7 +415,7 @@ def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, b
         rows = np.flatnonzero(hfov == h)
         for i in range(0, len(rows), batch):
             r = rows[i:i + batch]
-            pad = np.concatenate([r, np.full(batch - len(r), r[-1])]) if len(rows) > batch else r
+            pad = np.concatenate([r, np.full(batch - len(r), r[-1])])  # one shape per HFOV
             rgb, _ = render.render_batch(packed, ev.house[pad], ev.camera_position[pad], ev.camera_yaw[pad],
                                          ev.camera_pitch[pad], height=size, width=size, hfov_deg=float(h))
             out[r] = np.asarray(rgb)[:len(r)]
@@ -438,8 +443,27 @@ class RunAgent(NamedTuple):
     env_steps: int
 
     def policy(self, deterministic: bool = False) -> Policy:
-        from psljax.clip import encode_image
-        return agent_policy(self.agent_cfg, lambda p, rgb: encode_image(self.clip, p, rgb), deterministic)
+        """The agent as a Policy (`agent_policy`); one object per (architecture, CLIP model), so
+        the compiled rollout is shared by every checkpoint and dataset of that shape."""
+        return _run_policy(self.agent_cfg, self.clip.model_id, deterministic, self.clip)
+
+
+_POLICIES: dict = {}
+
+
+def _run_policy(agent_cfg, clip_id: str, deterministic: bool, clip) -> Policy:
+    from psljax.clip import encode_image
+    key = (agent_cfg, clip_id, deterministic)
+    if key not in _POLICIES:  # clip's params are an argument; its modules are fixed by clip_id
+        _POLICIES[key] = agent_policy(agent_cfg, lambda p, rgb: encode_image(clip, p, rgb), deterministic)
+    return _POLICIES[key]
+
+
+@functools.lru_cache(maxsize=4)
+def _load_vlm(name: str, pretrained, seed: int, dtype: str):
+    """config.clip's CLIP bundle, loaded once per process (psljax.experiment registers the offline models)."""
+    from psljax import experiment
+    return experiment.load_clip(name, pretrained, seed=seed, dtype=jnp.dtype(dtype))
 
 
 def run_config(run_dir: str):
@@ -501,7 +525,7 @@ def load_agent(run_dir: str, step: int, clip=None) -> RunAgent:
     import orbax.checkpoint as ocp
     from ml_collections import ConfigDict
 
-    from psljax import checkpoint, experiment, networks
+    from psljax import checkpoint, networks
     config = run_config(run_dir)
     _, saved = checkpoint.read_meta(run_dir, step)
     diffs = checkpoint.config_mismatch(saved, config.to_dict())
@@ -510,7 +534,8 @@ def load_agent(run_dir: str, step: int, clip=None) -> RunAgent:
                          + "; ".join(diffs))
     config = ConfigDict(saved)
     acfg = networks.agent_config(config.agent)
-    clip = clip if clip is not None else experiment.load_vlm(config)
+    c = config.clip
+    clip = clip if clip is not None else _load_vlm(c.name, c.pretrained, int(c.seed), str(c.dtype))
     size = int(config.env.image_size)
     d = int(clip.embed_dim)
     obs = networks.dummy_obs(acfg, 1, (size, size), d, d)
@@ -643,6 +668,8 @@ def prepare(run: RunAgent, task: str, *, episodes_path: str | None = None, goal_
             max_steps: int | None = None, cache_dir: str = ".cache") -> Prepared:
     """Load, validate and build a task's evaluation on a run (errors name the file / episode /
     field; nothing of the rollout is compiled)."""
+    import os
+
     from psljax import experiment
     goal_mode = check_task(task, goal_mode)
     if TASKS[task][1] == "text" and (run.clip.text_module is None or "text" not in run.clip.params):
@@ -657,7 +684,14 @@ def prepare(run: RunAgent, task: str, *, episodes_path: str | None = None, goal_
     if kind != TASKS[task][0]:
         raise ValueError(f"{path} holds {kind} episodes; task {task} needs a {TASKS[task][0]} dataset")
     scenes = episodes_lib.dataset_scenes(path, eps)
-    ev = episodes_lib.build_eval_episodes(eps, scenes)
+    try:
+        ev = episodes_lib.build_eval_episodes(eps, scenes)
+    except ValueError as err:
+        folder = os.path.join(os.path.dirname(os.path.abspath(path)), "scenes")
+        missing = [s.seed for s in scenes if not os.path.exists(os.path.join(folder, f"{s.seed}.json"))]
+        hint = (f"; scenes {missing} are missing from {folder} and were regenerated with generate_house(seed), "
+                "which may not be the houses the episodes were made in") if missing else ""
+        raise ValueError(f"{path}: {err}{hint}") from None
     goal = goal_embeddings(run, task, goal_mode, eps, scenes, ev, cache_dir)
     goal_rgb = None
     if "goal_rgb" in run.agent_cfg.inputs:

@@ -21,13 +21,13 @@ ACTION_NAMES = ("STOP", "FORWARD", "LEFT", "RIGHT", "UP", "DOWN")
 def agent_views(prep, trajectory: dict, e: int, steps: int) -> np.ndarray:
     """The agent's RGB frames (steps + 1, H, W, 3) uint8 at its recorded poses."""
     cam, agent = prep.settings.camera, prep.settings.agent
-    xy = trajectory["xy"][:steps + 1, e]
+    xy = trajectory["xy"][:, e]  # every recorded pose: one render shape for all episodes
     house = np.full(len(xy), int(prep.dataset.episodes.house[e]), np.int32)
     position = np.concatenate([xy, np.full((len(xy), 1), agent.camera_height, np.float32)], -1)
-    rgb, _ = render.render_batch(prep.dataset.packed, house, position, trajectory["yaw"][:steps + 1, e],
-                                 trajectory["pitch"][:steps + 1, e], height=cam.height, width=cam.width,
+    rgb, _ = render.render_batch(prep.dataset.packed, house, position, trajectory["yaw"][:, e],
+                                 trajectory["pitch"][:, e], height=cam.height, width=cam.width,
                                  hfov_deg=cam.hfov_deg, max_depth=cam.max_depth)
-    return np.round(np.clip(np.asarray(rgb), 0, 1) * 255).astype(np.uint8)
+    return np.round(np.clip(np.asarray(rgb[:steps + 1]), 0, 1) * 255).astype(np.uint8)
 
 
 def goal_panel(prep, e: int):

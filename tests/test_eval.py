@@ -1,0 +1,316 @@
+"""psljax.evaluate / eval.py on a tiny run: one real 2-room val house, 4-episode datasets of every
+task, the tiny recipe's agent with freshly initialised params saved as orbax checkpoints in
+train.py's layout (learner.params of the training state, config.json beside), a random support bank.
+
+The batch evaluator is checked against a one-episode-at-a-time Python loop written here (single
+renders, one move_agent per step, NumPy geodesic lookups and habitat's metric formulas)."""
+import gzip
+import json
+import os
+import shutil
+
+import imageio.v2 as imageio
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import eval as eval_cli
+from configs.tiny import get_config
+from envs import episodes, geodesic, physics, render
+from envs.config import TaskConfig
+from envs.physics import MOVE_FORWARD, STOP
+from envs.scene import generate_house, house_seeds
+from psljax import checkpoint, experiment, networks, sweep
+from psljax import evaluate as ev
+from psljax import support_bank as sb
+
+MAX_STEPS = 8
+NUM_ENVS = 3  # 4 episodes: a batch of 3 and a padded one; every rollout here has this shape
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    """4-episode imagenav / objectnav / instancenav datasets in one 2-room val house."""
+    root = tmp_path_factory.mktemp("datasets")
+    scenes = [generate_house(s, num_rooms=2) for s in house_seeds("val", 1)]
+    for kind in ("imagenav", "objectnav", "instancenav"):
+        d = episodes.generate_dataset(kind, scenes, 4, 0, TaskConfig(min_geodesic=0.5, max_geodesic=2.5))
+        episodes.write_dataset(str(root / kind / "val.json.gz"), d)
+        os.makedirs(root / kind / "scenes")
+        for s in scenes:
+            (root / kind / "scenes" / f"{s.seed}.json").write_text(s.to_json())
+    return root
+
+
+def save_run(path, config, seeds=(1, 2)):
+    """A run dir: config.json and checkpoints `seeds` (update numbers) of freshly initialised params."""
+    clip = experiment.load_vlm(config)
+    acfg = networks.agent_config(config.agent)
+    agent = networks.NavAgent(acfg)
+    size = int(config.env.image_size)
+    obs = networks.dummy_obs(acfg, 1, (size, size), clip.embed_dim, clip.embed_dim)
+    mngr = checkpoint.manager(str(path), keep=10)
+    for step in seeds:
+        params = agent.init(jax.random.key(step), obs, agent.initial_carry(1))
+        checkpoint.save(mngr, step, {"learner": {"params": params}}, config.to_json())
+    (path / "config.json").write_text(config.to_json(indent=1))
+    return clip
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("run")
+    clip = save_run(path, get_config())
+    members = np.random.default_rng(0).standard_normal((48, clip.embed_dim)).astype(np.float32)
+    sb.save_support_bank(sb.build_support_bank(members, capacity=64, clip_id=clip.model_id, dtype=jnp.float32),
+                         str(path / sb.SUPPORT_BANK_FILE))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def agent(run_dir):
+    return ev.load_agent(run_dir, 2)
+
+
+@pytest.fixture(scope="module")
+def objectnav(agent, data_dir):
+    return ev.prepare(agent, "objectnav", episodes_path=str(data_dir / "objectnav" / "val.json.gz"),
+                      goal_mode="sei", max_steps=MAX_STEPS)
+
+
+# ------------------------------------------------------------------ reference: one episode at a time
+def reference_episode(policy, params, prep, e, seed):
+    """Habitat's episode loop for episode e alone (module docstring). Returns (metrics, actions)."""
+    ep, data, settings = prep.episodes[e], prep.dataset, prep.settings
+    scene = prep.scenes[int(data.episodes.house[e])]
+    agent, cam = settings.agent, settings.camera
+    grid = geodesic.occupancy_grid(scene, inflate=agent.radius, agent_height=agent.height)
+    field = geodesic.device_field(geodesic.distance_field(grid, episodes.goal_points(ep)), grid.cell, np.float32)
+    field = field.astype(np.float16).astype(np.float32)  # as stored on device
+
+    def dist(xy):
+        iy, ix = np.clip(geodesic.world_to_cell_np(grid, xy), 0, np.array(field.shape) - 1)
+        return float(field[iy, ix])
+
+    _, model = physics.make_template(physics.DEFAULT_SLOTS, agent)
+    geoms = jax.tree.map(lambda a: jnp.asarray(a)[int(data.episodes.house[e])], data.geoms)
+    move = jax.jit(lambda pose, a: physics.move_agent(model, geoms, pose, a, agent))
+    xy, yaw, pitch = np.asarray(data.episodes.start_xy[e]), float(data.episodes.start_yaw[e]), 0.0
+    carry, prev, first = policy.init_carry(1), 0, True
+    d0 = dist(xy)
+    path_length, actions = 0.0, []
+    key = jax.random.fold_in(jax.random.key(seed), e)
+    for t in range(settings.max_steps):
+        rgb, depth = render.render(scene, np.array([*xy, agent.camera_height], np.float32), yaw, pitch,
+                                   height=cam.height, width=cam.width, hfov_deg=cam.hfov_deg)
+        obs = {"rgb": jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)[None], "depth": depth[None, ..., None],
+               "goal": data.goal[e][None], "prev_action": jnp.array([prev], jnp.int32), "first": jnp.array([first])}
+        action, carry = policy.act(params, obs, carry, jax.random.fold_in(key, t)[None])
+        action = int(action[0])
+        actions.append(action)
+        pose, _ = move(physics.AgentPose(xy=jnp.asarray(xy), yaw=jnp.float32(yaw), pitch=jnp.float32(pitch)),
+                       jnp.int32(action))
+        new_xy = np.asarray(pose.xy)
+        path_length += float(np.linalg.norm(new_xy - xy))
+        xy, yaw, pitch, prev, first = new_xy, float(pose.yaw), float(pose.pitch), action, False
+        if action == STOP:
+            break
+    d = dist(xy)
+    success = float(actions[-1] == STOP and d < settings.success_distance)
+    eff = d0 / max(path_length, d0) if max(path_length, d0) > 0 else 1.0
+    progress = 1.0 - d / d0 if d0 > 0 else 1.0
+    return {"success": success, "spl": success * eff, "soft_spl": max(0.0, progress) * eff,
+            "distance_to_goal": d, "num_steps": float(len(actions))}, actions
+
+
+def test_batch_evaluator_matches_one_episode_loop(agent, objectnav):
+    """4 episodes in batches of 3 (the last padded) == each episode alone, same seed: identical
+    actions, the same metrics (habitat formulas evaluated here in NumPy)."""
+    policy = agent.policy()
+    result = ev.evaluate(policy, agent.params, objectnav.dataset, objectnav.settings, seed=3, num_envs=NUM_ENVS,
+                         progress=False)
+    for e in range(objectnav.dataset.num_episodes):
+        want, actions = reference_episode(policy, agent.params, objectnav, e, seed=3)
+        n = len(actions)
+        np.testing.assert_array_equal(result.trajectory["action"][:n, e], actions)
+        assert np.all(result.trajectory["action"][n:, e] == STOP)  # frozen after the end
+        assert np.all(result.trajectory["xy"][n:, e] == result.trajectory["xy"][n, e])
+        for m, v in want.items():
+            np.testing.assert_allclose(result.metrics[m][e], v, atol=2e-3, err_msg=f"episode {e} {m}")
+
+
+def scripted(actions):
+    """A Policy that plays `actions` (T,) then STOP, ignoring observations (step count in the carry)."""
+    table = jnp.asarray(list(actions) + [STOP], jnp.int32)
+
+    def act(params, obs, carry, keys):
+        return table[jnp.minimum(carry, len(table) - 1)], carry + 1
+    return ev.Policy(lambda b: jnp.zeros((b,), jnp.int32), act)
+
+
+def test_metrics_of_hand_made_trajectories(objectnav):
+    """A scripted path: path length = 0.25 m per unblocked forward step (turns add nothing);
+    success only with STOP inside 0.1 m; soft SPL = max(0, 1 - d_T/d_0) * l*/max(l, l*);
+    the forward-only policy never STOPs, so it runs max_steps actions and never succeeds."""
+    plan = [MOVE_FORWARD, 2, MOVE_FORWARD, MOVE_FORWARD]
+    r = ev.evaluate(scripted(plan), None, objectnav.dataset, objectnav.settings, num_envs=NUM_ENVS, progress=False)
+    xy = r.trajectory["xy"]
+    moved = np.linalg.norm(np.diff(xy[:len(plan) + 1], axis=0), axis=-1).sum(0)
+    steps = np.linalg.norm(np.diff(xy[:len(plan) + 1], axis=0), axis=-1)
+    assert np.all(np.isclose(steps, 0) | np.isclose(steps, 0.25, atol=1e-5))
+    np.testing.assert_array_equal(r.metrics["num_steps"], len(plan) + 1)
+    d0 = np.asarray(jax.vmap(lambda i, p: episodes.eval_distance(objectnav.dataset.episodes, i, p))(
+        jnp.arange(4), objectnav.dataset.episodes.start_xy))
+    d = r.metrics["distance_to_goal"]
+    eff = d0 / np.maximum(moved, d0)
+    np.testing.assert_allclose(r.metrics["soft_spl"], np.maximum(0, 1 - d / d0) * eff, atol=1e-5)
+    np.testing.assert_array_equal(r.metrics["success"], (d < 0.1).astype(np.float32))
+    np.testing.assert_allclose(r.metrics["spl"], r.metrics["success"] * eff, atol=1e-6)
+
+    f = ev.evaluate(ev.FORWARD_POLICY, None, objectnav.dataset, objectnav.settings, num_envs=NUM_ENVS,
+                    progress=False)
+    np.testing.assert_array_equal(f.metrics["num_steps"], MAX_STEPS)
+    np.testing.assert_array_equal(f.metrics["success"], 0.0)
+
+
+def test_summaries_in_percent_over_seeds_and_categories():
+    per = {m: np.array([1.0, 0.0, 1.0, 0.0]) for m in ev.METRICS}
+    per["distance_to_goal"] = np.array([0.05, 2.0, 0.0, 1.0])
+    s = ev.summarize(per, ["chair", "bed", "chair", "chair"])
+    assert s["overall"]["success"] == 50.0 and s["overall"]["distance_to_goal"] == pytest.approx(0.7625)
+    assert s["per_category"]["chair"]["success"] == pytest.approx(200 / 3) and s["per_category"]["bed"]["episodes"] == 1
+    both = ev.over_seeds([s, ev.summarize({m: np.ones(4) for m in ev.METRICS}, ["chair", "bed", "chair", "chair"])])
+    assert both["overall"]["success"] == {"mean": 75.0, "std": 25.0}
+    assert both["per_category"]["bed"]["success"] == {"mean": 50.0, "std": 50.0}
+    assert "| psl | 75.0 ± 25.0 |" in ev.markdown_table("objectnav", "sei", {"psl": both})
+
+
+# ------------------------------------------------------------------ end to end through the run
+@pytest.mark.parametrize("task,goal_mode", [("objectnav", "sei"), ("objectnav", "text"), ("objectnav", "nearest"),
+                                            ("instancenav_text", "sei"), ("instancenav_image", None),
+                                            ("imagenav", None)])
+def test_every_task_and_goal_mode_end_to_end(run_dir, data_dir, task, goal_mode):
+    kind = ev.TASKS[task][0]
+    report = ev.evaluate_run(run_dir, task, episodes_path=str(data_dir / kind / "val.json.gz"), goal_mode=goal_mode,
+                             max_steps=MAX_STEPS, baselines=task == "objectnav" and goal_mode == "sei",
+                             num_envs=NUM_ENVS, progress=False)
+    mode = goal_mode or "image"
+    path = os.path.join(run_dir, "eval", f"{task}-{mode}.json")
+    saved = json.load(open(path))
+    assert saved["checkpoint"] == 2 and saved["goal_mode"] == mode and saved["num_episodes"] == 4
+    assert saved["success_distance"] == (1.0 if task == "imagenav" else 0.1)
+    methods = ["psl", "random", "forward"] if report["methods"].keys() != {"psl"} else ["psl"]
+    assert list(saved["methods"]) == methods
+    for m in methods:
+        o = saved["methods"][m]["overall"]
+        assert 0 <= o["success"]["mean"] <= 100 and 1 <= o["num_steps"]["mean"] <= MAX_STEPS
+        rows = [r for r in saved["episodes"] if r["method"] == m]
+        assert len(rows) == 4
+        np.testing.assert_allclose(np.mean([r["spl"] for r in rows]) * 100, saved["methods"][m]["overall"]["spl"]["mean"],
+                                   atol=1e-4)
+    if "forward" in methods:
+        assert saved["methods"]["forward"]["overall"]["num_steps"]["mean"] == MAX_STEPS
+    if kind != "imagenav":
+        assert set(saved["methods"]["psl"]["per_category"]) == {r["category"] for r in saved["episodes"]}
+    lines = open(path.replace(".json", ".episodes.jsonl")).read().splitlines()
+    assert len(lines) == 4 * len(methods)
+    assert report["table"].splitlines()[2] == "| Method | SR | SPL | SoftSPL | DTG (m) |"
+
+
+def test_goal_modes_give_their_embeddings(agent, data_dir, objectnav):
+    """text: the unit CLIP text query; sei: Eq. 3 over the bank (a NumPy softmax here); nearest:
+    the bank member of highest cosine."""
+    eps = objectnav.episodes
+    query = ev.text_queries(agent, "objectnav", eps)
+    bank = sb.load_support_bank(os.path.join(agent.run_dir, sb.SUPPORT_BANK_FILE)).members.astype(np.float64)
+    temperature = experiment.store_settings(agent.config, agent.clip).temperature
+    qn = query / np.linalg.norm(query, axis=-1, keepdims=True)
+    bn = bank / np.linalg.norm(bank, axis=-1, keepdims=True)
+    logits = temperature * qn @ bn.T
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    sei = (w / w.sum(-1, keepdims=True)) @ bank
+    want = {"text": qn, "sei": sei / np.linalg.norm(sei, axis=-1, keepdims=True),
+            "nearest": bn[np.argmax(logits, -1)]}
+    for mode, z in want.items():
+        got = ev.goal_embeddings(agent, "objectnav", mode, eps, objectnav.scenes, objectnav.dataset.episodes)
+        np.testing.assert_allclose(got, z, atol=2e-4, err_msg=mode)
+
+
+def test_videos_and_sweep_files_are_valid(run_dir, data_dir):
+    episodes_path = str(data_dir / "objectnav" / "val.json.gz")
+    report = ev.evaluate_run(run_dir, "objectnav", episodes_path=episodes_path, max_steps=MAX_STEPS, videos=2,
+                             baselines=False, num_envs=NUM_ENVS, progress=False)
+    assert len(report["videos"]) == 2
+    for path, row in zip(report["videos"], report["episodes"][:2]):
+        reader = imageio.get_reader(path)
+        frames = [f for f in reader]
+        assert len(frames) == row["num_steps"] + 1 and frames[0].shape == (256, 768, 3)
+
+    out = eval_cli.main(["--run", run_dir, "--task", "objectnav", "--episodes", episodes_path, "--all-checkpoints",
+                         "--max-steps", str(MAX_STEPS), "--num-envs", str(NUM_ENVS), "--no-progress"])
+    rows = open(out["csv"]).read().splitlines()
+    assert rows[0] == "step,env_steps,success,spl,soft_spl,distance_to_goal,best" and len(rows) == 3
+    assert sum(int(r.split(",")[-1]) for r in rows[1:]) == 1
+    png = imageio.imread(out["png"])
+    assert png.ndim == 3 and png.shape[0] > 100
+    best = json.load(open(out["best_file"]))
+    assert ev.resolve_checkpoint(run_dir, "best", "objectnav", "sei") == best["step"] == out["best"]["step"]
+
+
+# ------------------------------------------------------------------ bad input, before compilation
+def test_bad_runs_fail_clearly(tmp_path, run_dir):
+    (tmp_path / "config.json").write_text(get_config().to_json())
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        ev.resolve_checkpoint(str(tmp_path), "latest")
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        ev.run_config(str(tmp_path / "nothing"))
+    with pytest.raises(ValueError, match=r"not among the run's checkpoints \[1, 2\]"):
+        ev.resolve_checkpoint(run_dir, "7")
+    with pytest.raises(FileNotFoundError, match="run the sweep first"):
+        ev.resolve_checkpoint(run_dir, "best", "instancenav_text", "nearest")
+
+    other = tmp_path / "other"
+    shutil.copytree(run_dir, other, ignore=shutil.ignore_patterns("eval"))
+    config = get_config()
+    config.agent.core_hidden = 32
+    (other / "config.json").write_text(config.to_json())
+    with pytest.raises(ValueError, match=r"another architecture.*agent.core_hidden: 64 \(checkpoint\) vs 32"):
+        ev.load_agent(str(other), 2)
+
+    small = tmp_path / "small"
+    save_run(small, config, seeds=(1,))  # params of a 32-unit core ...
+    (small / "config.json").write_text(get_config().to_json())
+    meta = small / "checkpoints" / "1" / "meta" / "metadata"  # ... under the meta config of a 64-unit one
+    saved = json.load(open(meta))
+    saved["config"]["agent"]["core_hidden"] = 64
+    json.dump(saved, open(meta, "w"))
+    with pytest.raises(ValueError, match=r"checkpoint 1: params/params/actor/kernel has shape \(32, 6\), this architecture needs \(64, 6\)"):
+        ev.load_agent(str(small), 1)
+
+
+def test_bad_tasks_and_datasets_fail_clearly(tmp_path, agent, data_dir):
+    with pytest.raises(ValueError, match="task = 'pointnav'"):
+        ev.check_task("pointnav")
+    with pytest.raises(ValueError, match="goal mode = 'clip'"):
+        ev.check_task("objectnav", "clip")
+    with pytest.raises(ValueError, match="holds objectnav episodes; task imagenav needs a imagenav dataset"):
+        ev.prepare(agent, "imagenav", episodes_path=str(data_dir / "objectnav" / "val.json.gz"))
+    import dataclasses
+    mute = agent._replace(clip=dataclasses.replace(agent.clip, text_module=None))
+    with pytest.raises(ValueError, match="needs a text goal, but the run's VLM .* has no text tower"):
+        ev.prepare(mute, "objectnav", episodes_path=str(data_dir / "objectnav" / "val.json.gz"))
+
+    with gzip.open(data_dir / "objectnav" / "val.json.gz", "rt") as f:
+        data = json.load(f)
+    del data["episodes"][2]["start_rotation"]
+    bad = tmp_path / "bad" / "val.json.gz"
+    episodes.write_dataset(str(bad), data)
+    with pytest.raises(ValueError, match=r"val.json.gz: episode 2: missing field 'start_rotation'"):
+        ev.prepare(agent, "objectnav", episodes_path=str(bad))
+
+    lost = tmp_path / "lost" / "val.json.gz"  # no scenes/ beside it, and houses of another room count
+    os.makedirs(lost.parent)
+    shutil.copy(data_dir / "objectnav" / "val.json.gz", lost)
+    with pytest.raises(ValueError, match=r"lost/val.json.gz: episode 0: .* scenes \[1000000\] are missing"):
+        ev.prepare(agent, "objectnav", episodes_path=str(lost))
