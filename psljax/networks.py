@@ -288,3 +288,12 @@ def dummy_obs(cfg: AgentConfig, batch: int, image_hw: tuple, goal_dim: int, clip
     for k in cfg.inputs:
         obs[k] = jnp.zeros((1, batch) + shapes[k], jnp.float32)
     return obs
+
+
+def init_params(agent: NavAgent, key: jax.Array, obs: dict, carry):
+    """agent.init(key, obs, carry) with the parameters drawn from an RBG key derived from `key`:
+    XLA compiles one RngBitGenerator far faster than a threefry program per initialiser (a
+    ResNet-9's init: 33 s -> 7 s on CPU). Deterministic in `key`."""
+    rbg = jax.random.wrap_key_data(jnp.tile(jax.random.key_data(key), 2), impl="rbg")
+    return agent.init(rbg, obs, carry)
+

@@ -285,10 +285,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         obs = observe(frozen, actors.env_state.obs, actors.prev_action, actors.first)
         inputs = agent_inputs(jax.tree.map(lambda a: a[None], obs),
                               jax.random.key_data(jax.random.split(k_par, n))[None])
-        # Parameters drawn with an RBG key: XLA compiles RngBitGenerator ~5x faster than one
-        # threefry program per initialiser (33 s -> 7 s for a ResNet-9 on CPU).
-        rbg = jax.random.wrap_key_data(jnp.tile(jax.random.key_data(k_par), 2), impl="rbg")
-        params = agent.init(rbg, inputs, actors.carry)
+        params = networks.init_params(agent, k_par, inputs, actors.carry)
         learner = Learner(params, tx.init(params), k_run, jnp.zeros((), jnp.int32))
         return Runner(learner, actors)
 

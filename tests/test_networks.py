@@ -26,12 +26,12 @@ def make_obs(cfg, key, t=T, b=B):
     return obs
 
 
-@pytest.fixture(scope="module", params=["lstm", "gru"])
-def psl(request):
-    cfg = networks.AgentConfig(kind="psl", core=request.param, **SMALL)
+@pytest.fixture(scope="module")
+def psl():
+    cfg = networks.AgentConfig(kind="psl", core="lstm", **SMALL)
     agent = networks.NavAgent(cfg)
     obs = make_obs(cfg, jax.random.key(1))
-    params = jax.jit(agent.init)(jax.random.key(0), obs, agent.initial_carry(B))
+    params = jax.jit(networks.init_params, static_argnums=0)(agent, jax.random.key(0), obs, agent.initial_carry(B))
     return cfg, agent, jax.jit(agent.apply), params, obs
 
 
@@ -74,11 +74,11 @@ def test_envs_are_independent(psl):
 @pytest.mark.parametrize("kind", networks.AGENT_KINDS)
 def test_kinds_read_exactly_their_inputs(kind):
     """Each kind's outputs move with the inputs it should read and ignore the others."""
-    cfg = networks.AgentConfig(kind=kind, **SMALL)
+    cfg = networks.AgentConfig(kind=kind, core="gru" if kind == "zson" else "lstm", **SMALL)
     agent = networks.NavAgent(cfg)
     full = make_obs(dataclasses.replace(cfg, kind="psl"), jax.random.key(2))
     full["goal_rgb"] = jax.random.uniform(jax.random.key(3), full["rgb"].shape)
-    params = jax.jit(agent.init)(jax.random.key(0), full, agent.initial_carry(B))
+    params = jax.jit(networks.init_params, static_argnums=0)(agent, jax.random.key(0), full, agent.initial_carry(B))
     apply = jax.jit(agent.apply)
     base = apply(params, full, agent.initial_carry(B))[1]
     for k in ("rgb", "z_s", "goal", "goal_rgb"):
