@@ -195,8 +195,10 @@ def init_state(policy: Policy, data: EvalDataset, index, seed_key) -> EvalState:
                      prev_action=jnp.zeros((b,), jnp.int32), first=jnp.ones((b,), bool))
 
 
-def step(policy: Policy, params, data: EvalDataset, s: EvalState, t, settings: EvalSettings, mjx_model):
+def step(policy: Policy, params, data: EvalDataset, s: EvalState, t, settings: EvalSettings, mjx_model,
+         success_distance):
     """One action of every running episode at step t; ended episodes stay as they are.
+    success_distance: () m (an argument, not static, so the tasks share one program).
     Returns (state, (xy (B, 2), yaw, pitch, action (B,)) after the step)."""
     obs = _observe(data, s, settings)
     keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(s.key)
@@ -209,7 +211,7 @@ def step(policy: Policy, params, data: EvalDataset, s: EvalState, t, settings: E
     distance = _distance(data.episodes, s.index, pose.xy)
     stats = jax.vmap(lambda st, a, b, c: st.update(a, b, c))(s.stats, s.xy, pose.xy, collided)
     stop = action == STOP
-    nav = jax.vmap(lambda st, sp, d: metrics.navigation_metrics(st, sp, d, settings.success_distance))(
+    nav = jax.vmap(lambda st, sp, d: metrics.navigation_metrics(st, sp, d, success_distance))(
         stats, stop, distance)
     done = stop | (stats.num_steps >= settings.max_steps)
     new = s.replace(xy=pose.xy, yaw=pose.yaw, pitch=pose.pitch, distance=distance, stats=stats, done=done,
@@ -222,13 +224,13 @@ def step(policy: Policy, params, data: EvalDataset, s: EvalState, t, settings: E
 
 @functools.lru_cache(maxsize=16)
 def _compiled(policy: Policy, settings: EvalSettings, chunk: int):
-    """jit of init and of `chunk` steps (params and the dataset are arguments, so one program
-    serves every checkpoint of a run and every dataset of the same shapes)."""
+    """jit of init and of `chunk` steps (params, the dataset and the success radius are arguments,
+    so one program serves every checkpoint of a run and every task's dataset of the same shapes)."""
     _, mjx_model = physics.make_template(physics.DEFAULT_SLOTS, settings.agent)
 
-    def run(params, data, s, t0):
+    def run(params, data, s, t0, success_distance):
         def body(s, t):
-            return step(policy, params, data, s, t, settings, mjx_model)
+            return step(policy, params, data, s, t, settings, mjx_model, success_distance)
         return jax.lax.scan(body, s, t0 + jnp.arange(chunk))
 
     return jax.jit(functools.partial(init_state, policy)), jax.jit(run)
@@ -266,7 +268,8 @@ def evaluate(policy_fn: Policy, params, dataset: EvalDataset, settings: EvalSett
     if b < 1:
         raise ValueError(f"num_envs = {num_envs}: must be >= 1")
     chunk = max(1, min(chunk_steps, settings.max_steps))
-    init, run = _compiled(policy_fn, settings, chunk)
+    init, run = _compiled(policy_fn, settings._replace(success_distance=0.0), chunk)
+    radius = jnp.float32(settings.success_distance)
     seed_key = jax.random.key(seed)
     out = {m: np.zeros(e, np.float32) for m in METRICS}
     num_chunks = -(-settings.max_steps // chunk)
@@ -280,7 +283,7 @@ def evaluate(policy_fn: Policy, params, dataset: EvalDataset, settings: EvalSett
         parts = {"xy": [np.asarray(s.xy)[None]], "yaw": [np.asarray(s.yaw)[None]],
                  "pitch": [np.asarray(s.pitch)[None]], "action": []}
         for c in range(num_chunks):
-            s, (xy, yaw, pitch, action) = run(params, dataset, s, jnp.int32(c * chunk))
+            s, (xy, yaw, pitch, action) = run(params, dataset, s, jnp.int32(c * chunk), radius)
             for k, v in zip(("xy", "yaw", "pitch", "action"), (xy, yaw, pitch, action)):
                 parts[k].append(np.asarray(v))
             bar.update(chunk)

@@ -93,6 +93,7 @@ def reference_episode(policy, params, prep, e, seed):
         iy, ix = np.clip(geodesic.world_to_cell_np(grid, xy), 0, np.array(field.shape) - 1)
         return float(field[iy, ix])
 
+    packed = jax.tree.map(lambda x: x[int(data.episodes.house[e])], data.packed)
     _, model = physics.make_template(physics.DEFAULT_SLOTS, agent)
     geoms = jax.tree.map(lambda a: jnp.asarray(a)[int(data.episodes.house[e])], data.geoms)
     move = jax.jit(lambda pose, a: physics.move_agent(model, geoms, pose, a, agent))
@@ -102,7 +103,7 @@ def reference_episode(policy, params, prep, e, seed):
     path_length, actions = 0.0, []
     key = jax.random.fold_in(jax.random.key(seed), e)
     for t in range(settings.max_steps):
-        rgb, depth = render.render(scene, np.array([*xy, agent.camera_height], np.float32), yaw, pitch,
+        rgb, depth = render.render(packed, np.array([*xy, agent.camera_height], np.float32), yaw, pitch,
                                    height=cam.height, width=cam.width, hfov_deg=cam.hfov_deg)
         obs = {"rgb": jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)[None], "depth": depth[None, ..., None],
                "goal": data.goal[e][None], "prev_action": jnp.array([prev], jnp.int32), "first": jnp.array([first])}
