@@ -388,9 +388,9 @@ def material_texture(material, q, n_local):
     xface = (an[..., 0] > an[..., 1]) & ~top
     a = jnp.where(xface, q[..., 1], q[..., 0])
     b = jnp.where(top, q[..., 1], q[..., 2])
-    wood = 0.78 + 0.22 * jnp.sin(2 * jnp.pi * (7.0 * a + 0.8 * jnp.sin(3.1 * b + 1.7 * a))) ** 2
+    wood = 0.78 + 0.22 * jnp.sin(2 * jnp.pi * (3.5 * a + 0.6 * jnp.sin(2.3 * b + 1.7 * a))) ** 2
     metal = 0.92 + 0.08 * _hash2(jnp.zeros_like(a, jnp.int32), jnp.floor(b * 160).astype(jnp.int32))
-    fabric = 0.86 + 0.14 * ((jnp.floor(a * 40) + jnp.floor(b * 40)) % 2)
+    fabric = 0.86 + 0.14 * ((jnp.floor(a * 25) + jnp.floor(b * 25)) % 2)
     leather = 0.80 + 0.20 * _value_noise(a * 7, b * 7)
     grid = jnp.minimum(jnp.abs(a * 5 - jnp.round(a * 5)), jnp.abs(b * 5 - jnp.round(b * 5)))
     ceramic = jnp.where(grid < 0.04, 0.6, 1.0)
