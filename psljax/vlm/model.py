@@ -10,6 +10,7 @@ sidecar `world-small.json` holding their sha256, checked at load, and the traini
     clip = load_clip("psljax/world-small", pretrained="runs/vlm/world-small.npz")  # a checkpoint
 """
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -131,7 +132,7 @@ def load_checkpoint(path: str, expected_sha256: Union[str, None] = None) -> tupl
         raise ValueError(f"VLM weights {path}: no '__config__' entry (not a psljax.vlm checkpoint)")
     config = VLMConfig.from_json(str(flat.pop("__config__")), path)
     _check_tokenizer(config, path)
-    want = traverse_util.flatten_dict(jax.eval_shape(init_params, config, jax.random.key(0)), sep="/")
+    want = traverse_util.flatten_dict(jax.eval_shape(functools.partial(init_params, config), jax.random.key(0)), sep="/")
     if set(want) != set(flat):
         raise ValueError(f"VLM weights {path}: parameters {sorted(set(want) ^ set(flat))[:4]} differ from the config's towers")
     for k, spec in want.items():

@@ -16,6 +16,7 @@ import argparse
 import hashlib
 import json
 import os
+import shlex
 import sys
 import time
 
@@ -179,7 +180,7 @@ def pretrain(args) -> dict:
     card = {
         "name": "psljax/world-small", "config": json.loads(config.to_json()), "sha256": digest,
         "weights": os.path.basename(args.out), "dtype": "float16",
-        "command": "python -m psljax.vlm.pretrain " + " ".join(sys.argv[1:]) if __name__ == "__main__" else "",
+        "command": "python -m psljax.vlm.pretrain " + shlex.join(sys.argv[1:]) if __name__ == "__main__" else "",
         "data": {"split": "train", "houses": args.houses, "offset": args.offset, "images": int(len(ds.images)),
                  "object_views": int((ds.object_id >= 0).sum()), "labels": int(len(ds.captions)),
                  "captions": int(len(np.unique(ds.captions))), "views_per_object": args.views_per_object,

@@ -11,6 +11,7 @@ envs.episodes.describe) of the views' houses, each view ranked against its own h
 figures for a random-weight model of the same config give the floor.
 """
 import argparse
+import functools
 import json
 
 import jax
@@ -26,15 +27,22 @@ def _normed(x):
     return x / jnp.linalg.norm(x, axis=-1, keepdims=True)
 
 
+@functools.partial(jax.jit, static_argnums=0)  # keyed by the tower's config: models of one config share it
+def _embed_images(module, params, images):
+    return _normed(encode_image(module, params, images.astype(jnp.float32) / 255.0))
+
+
 def _text(bundle, texts) -> np.ndarray:
     return np.asarray(_normed(encode_text(bundle, bundle.params["text"], jnp.asarray(tokenize(texts, bundle)))))
 
 
 def image_embeddings(bundle, images: np.ndarray, batch: int = 256) -> np.ndarray:
-    """(N, S, S, 3) uint8 -> (N, D) L2-normalised image embeddings."""
-    fn = jax.jit(lambda p, x: _normed(encode_image(bundle, p, x.astype(jnp.float32) / 255.0)))
-    return np.concatenate([np.asarray(fn(bundle.params["image"], images[s:s + batch]))
-                           for s in range(0, len(images), batch)])
+    """(N, S, S, 3) uint8 -> (N, D) L2-normalised image embeddings (the last batch padded)."""
+    pad = -len(images) % batch if len(images) > batch else 0
+    images = np.concatenate([images, np.zeros((pad,) + images.shape[1:], images.dtype)])
+    out = [np.asarray(_embed_images(bundle.image_module, bundle.params["image"], images[s:s + batch]))
+           for s in range(0, len(images), batch)]
+    return np.concatenate(out)[:len(images) - pad]
 
 
 def _top1(emb, names, truth, prompt, bundle) -> float:
