@@ -9,8 +9,8 @@ from configs.base import base_config
 def get_config():
     c = base_config()
     c.name = "default"
-    c.total_steps = 200_000
-    c.agent.update(encoder="resnet9", encoder_width=16, encoder_groups=8, encoder_size=32,
+    c.total_steps = 60_000
+    c.agent.update(encoder="resnet9", encoder_width=8, encoder_groups=4, encoder_size=32,
                    spm_hidden=(128,), spm_out=128, core_hidden=128, core_layers=1)
     c.clip.update(name="tiny-vit", pretrained=None)
     c.env.update(houses="train:4", num_rooms=2, num_goals=8, image_size=32, max_steps=64,
