@@ -130,13 +130,13 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     """Train `config` into `run_dir` (checks, builds, compiles, loops). Returns (the final training
     state `ppo.Runner`, the last update's metrics). Raises FloatingPointError on a non-finite loss."""
     import jax
+    if config.distributed:  # before anything touches a device (the imports below may)
+        jax.distributed.initialize()
     from tqdm import tqdm
 
     from psljax import checkpoint, experiment, networks, ppo, support_bank
     from psljax.run_log import RunLog
 
-    if config.distributed:
-        jax.distributed.initialize()
     networks.agent_config(config.agent)  # architecture errors before any house is built
     ppo.check_config(config, jax.device_count())
     config_json = config.to_json(indent=1)
