@@ -241,10 +241,11 @@ def make_dataset(house_seeds: list[int], num_images: int, *, seed: int = 0, view
         views = [sample_views(s, rng, views_per_object,
                               num_random_views(s, views_per_object) if random_views else 0, hfov_deg) for s in group]
         packed = stack_scenes(group, max_primitives=budget)
-        idx = np.concatenate([np.full(len(v.yaw), i) for i, v in enumerate(views)])
-        positions = np.concatenate([v.position for v in views])
-        rgb, prim = _render(packed, idx, positions, np.concatenate([v.yaw for v in views]),
-                            np.concatenate([v.pitch for v in views]), image_size, hfov_deg, render_chunk)
+        keep = num_images - made  # cameras past the asked number are not rendered
+        idx = np.concatenate([np.full(len(v.yaw), i) for i, v in enumerate(views)])[:keep]
+        positions = np.concatenate([v.position for v in views])[:keep]
+        rgb, prim = _render(packed, idx, positions, np.concatenate([v.yaw for v in views])[:keep],
+                            np.concatenate([v.pitch for v in views])[:keep], image_size, hfov_deg, render_chunk)
         labels = label_views(np.asarray(packed.object_id)[idx], prim)
         table: dict[tuple, int] = {}
         for j, (i, lab) in enumerate(zip(idx, labels)):
@@ -276,7 +277,7 @@ def make_dataset(house_seeds: list[int], num_images: int, *, seed: int = 0, view
         out["images"].append(rgb)
         made += len(idx)
         if bar is not None:
-            bar.update(min(len(idx), num_images - (made - len(idx))))
+            bar.update(len(idx))
         if made >= num_images:
             break
     if bar is not None:
