@@ -14,7 +14,8 @@ Per update: a `lax.scan` of `rollout_len` steps over vmapped environments; GAE (
 state at each sequence start taken from the rollout, re-run with the episode-start resets.
 
   delta_t = r_t + gamma * V_next_t - V(s_t),  V_next_t = V(s_{t+1}) if not done_t,
-            B_t if truncated_t (time limit: bootstrap), 0 if terminated_t
+            B_t if truncated_t (time limit: bootstrap), 0 if terminated_t;
+  B_t = V(s_t): NavEnv keeps no terminal observation, so a truncated step's own value stands in
   A_t = delta_t + gamma * lambda * (1 - done_t) * A_{t+1},   R_t = A_t + V(s_t)
   L = -E[min(rho A, clip(rho, 1 +- eps) A)] + c_v * 0.5 E[max((V - R)^2, (V_clip - R)^2)] - c_e H
 with rho = pi/pi_old and V_clip = V_old + clip(V - V_old, +-eps). Advantages are not normalised
