@@ -21,7 +21,7 @@ from envs import episodes, geodesic, physics, render
 from envs.config import TaskConfig
 from envs.physics import MOVE_FORWARD, STOP
 from envs.scene import generate_house, house_seeds
-from psljax import checkpoint, experiment, networks, sweep
+from psljax import checkpoint, experiment, networks
 from psljax import evaluate as ev
 from psljax import support_bank as sb
 
