@@ -465,8 +465,9 @@ def _run_policy(agent_cfg, clip_id: str, deterministic: bool, clip) -> Policy:
 @functools.lru_cache(maxsize=4)
 def _load_vlm(name: str, pretrained, seed: int, dtype: str):
     """config.clip's CLIP bundle, loaded once per process (psljax.experiment registers the offline models)."""
-    from psljax import experiment
-    return experiment.load_clip(name, pretrained, seed=seed, dtype=jnp.dtype(dtype))
+    from psljax import experiment  # noqa: F401  (registers the offline CLIP models)
+    from psljax.clip import load_clip
+    return load_clip(name, pretrained, seed=seed, dtype=jnp.dtype(dtype))
 
 
 def run_config(run_dir: str):
