@@ -108,7 +108,7 @@ def test_clip_loss_matches_a_numpy_reference():
 def test_pretrain_smoke_writes_a_loadable_checkpoint(tmp_path):
     out = str(tmp_path / "w.npz")
     args = vpretrain.parse_args(["--houses", "2", "--images", "16", "--batch", "8", "--steps", "2",
-                                 "--steps-per-call", "2", "--embed-dim", "32", "--image-width", "8",
+                                 "--steps-per-call", "2", "--lowres", "0.5", "--embed-dim", "32", "--image-width", "8",
                                  "--text-width", "32", "--text-layers", "1", "--cache-dir", "", "--out", out])
     card = vpretrain.pretrain(args)
     assert card["training"]["steps"] == 2 and np.isfinite(card["training"]["final_loss"])

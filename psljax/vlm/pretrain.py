@@ -9,7 +9,7 @@ I, T the L2-normalised image / text embeddings of a batch, s = exp(logit_scale) 
 Y the target distribution: row i spreads evenly over the batch captions whose tokens equal
 caption i's (identical captions of different images are positives, not negatives).
 Each step draws `batch` images uniformly and one of each image's captions; images are flipped
-left-right at random. Writes the checkpoint (float16, psljax.vlm.model format) and a card .json
+left-right at random, and a fraction --lowres of them is seen at half resolution. Writes the checkpoint (float16, psljax.vlm.model format) and a card .json
 beside it (config, sha256, command, data and training figures). Reproducible from --seed.
 """
 import argparse
@@ -52,18 +52,25 @@ def tokenize_captions(captions: np.ndarray, bundle) -> np.ndarray:
     return tokenize(list(unique), bundle)[inverse].reshape(*captions.shape, -1)
 
 
-def make_train_chunk(bundle, optimizer, tokens, images, caption_index, batch: int, steps: int):
+def make_train_chunk(bundle, optimizer, tokens, images, caption_index, batch: int, steps: int, lowres: float = 0.0):
     """A jitted `(params, opt_state, key) -> (params, opt_state, key, loss (steps,), acc (steps,))`
     running `steps` optimizer steps in a scan over batches drawn on device from `images` (N, S, S, 3)
-    uint8, `caption_index` (N,) and the caption `tokens` (K, M, L)."""
+    uint8, `caption_index` (N,) and the caption `tokens` (K, M, L). A fraction `lowres` of the
+    images is 2x2-averaged and upsampled back (bilinear), as frames of a half-size camera reach
+    the tower through `preprocess`."""
     n, m = images.shape[0], tokens.shape[1]
 
     def loss_fn(params, key):
-        k_img, k_cap, k_flip = jax.random.split(key, 3)
+        k_img, k_cap, k_flip, k_low = jax.random.split(key, 4)
         idx = jax.random.randint(k_img, (batch,), 0, n)
         tok = tokens[caption_index[idx], jax.random.randint(k_cap, (batch,), 0, m)]
         rgb = images[idx].astype(jnp.float32) / 255.0
         rgb = jnp.where(jax.random.bernoulli(k_flip, 0.5, (batch, 1, 1, 1)), rgb[:, :, ::-1], rgb)
+        if lowres > 0:  # the frame as a half-size camera would see it, upsampled as preprocess does
+            b, h, w, c = rgb.shape
+            half = rgb.reshape(b, h // 2, 2, w // 2, 2, c).mean(axis=(2, 4))
+            up = jax.image.resize(half, rgb.shape, method="bilinear")
+            rgb = jnp.where(jax.random.bernoulli(k_low, lowres, (batch, 1, 1, 1)), up, rgb)
         same = jnp.all(tok[:, None] == tok[None], axis=-1)
         return clip_loss(encode_image(bundle, params["image"], rgb), encode_text(bundle, params["text"], tok),
                          params["logit_scale"], same)
@@ -127,6 +134,8 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--lowres", type=float, default=0.0,
+                   help="fraction of images seen at half resolution (upsampled), for 32 px cameras")
     p.add_argument("--steps-per-call", type=int, default=50, help="optimizer steps per jitted scan")
     p.add_argument("--embed-dim", type=int, default=VLMConfig.embed_dim)
     p.add_argument("--image-width", type=int, default=VLMConfig.image_width)
@@ -156,7 +165,7 @@ def pretrain(args) -> dict:
     opt_state = optimizer.init(params)
     per_call = min(args.steps_per_call, args.steps)
     chunk = make_train_chunk(bundle, optimizer, jnp.asarray(tokens), jnp.asarray(ds.images),
-                             jnp.asarray(ds.caption_index), args.batch, per_call)
+                             jnp.asarray(ds.caption_index), args.batch, per_call, args.lowres)
     import tqdm
 
     losses, accs = [], []
@@ -186,7 +195,7 @@ def pretrain(args) -> dict:
                  "captions": int(len(np.unique(ds.captions))), "views_per_object": args.views_per_object,
                  "hfov_deg": args.hfov, "image_size": args.image_size, "seed": args.seed,
                  "tokens_used": int(used.sum())},
-        "training": {"steps": steps, "batch": args.batch, "lr": args.lr, "weight_decay": args.weight_decay,
+        "training": {"steps": steps, "batch": args.batch, "lr": args.lr, "weight_decay": args.weight_decay, "lowres": args.lowres,
                      "final_loss": float(np.concatenate(losses)[-per_call:].mean()),
                      "final_batch_accuracy": float(np.concatenate(accs)[-per_call:].mean()),
                      "logit_scale": float(np.exp(params["logit_scale"])), "render_s": round(render_s, 1),
