@@ -484,9 +484,14 @@ def run_config(run_dir: str):
 
 
 def checkpoint_steps(run_dir: str) -> list[int]:
-    """Saved checkpoint steps (updates) of a run, ascending; FileNotFoundError if there are none."""
+    """Saved checkpoint steps (updates) of a run, ascending; FileNotFoundError if the run has no
+    config.json or no checkpoint (nothing is created on disk)."""
+    import os
+
     from psljax import checkpoint
-    steps = sorted(checkpoint.manager(run_dir, keep=1_000_000).all_steps())
+    run_config(run_dir)
+    folder = os.path.join(run_dir, "checkpoints")
+    steps = sorted(checkpoint.manager(run_dir, keep=1_000_000).all_steps()) if os.path.isdir(folder) else []
     if not steps:
         raise FileNotFoundError(f"{run_dir}: no checkpoint under {run_dir}/checkpoints")
     return steps
