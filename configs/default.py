@@ -1,7 +1,10 @@
 """`python train.py` with no arguments: PSL on a laptop CPU in about 10 minutes.
 
-A few small houses, 32 px frames, a miniature ResNet, a miniature random-weight CLIP (offline),
-16 envs; short episodes with near goals so that learning shows in the logs.
+A few small houses, 32 px frames, a miniature ResNet, the shipped offline VLM `psljax/world-small`
+(trained on our world, so goal-view entropy, the support bank and text goals carry real semantics;
+goal views are rendered at its native 64 px), 16 envs; short episodes with near goals so that
+learning shows in the logs. `--config.clip.name=RN50 --config.clip.pretrained=openai` (or a
+checkpoint path) switches to open_clip weights.
 """
 from configs.base import base_config
 
@@ -12,10 +15,10 @@ def get_config():
     c.total_steps = 60_000
     c.agent.update(encoder="resnet9", encoder_width=8, encoder_groups=4, encoder_size=32,
                    spm_hidden=(128,), spm_out=128, core_hidden=128, core_layers=1)
-    c.clip.update(name="tiny-vit", pretrained=None)
+    c.clip.update(name="psljax/world-small", pretrained=None)
     c.env.update(houses="train:4", num_rooms=2, num_goals=8, image_size=32, max_steps=64,
                  min_geodesic=1.0, max_geodesic=3.0)
-    c.store.update(num_yaws=8, num_keep=4, image_size=32)
+    c.store.update(num_yaws=8, num_keep=4, image_size=64)
     c.ppo.update(num_envs=16, rollout_len=32, epochs=2, num_minibatches=2, lr=1e-3, max_grad_norm=0.5,
                  updates_per_chunk=5)
     c.support_bank.capacity = 10_000

@@ -17,6 +17,7 @@ import numpy as np
 from envs import nav_env
 from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.scene import generate_house, house_seeds
+import psljax.vlm  # noqa: F401  (registers the offline default VLM 'psljax/world-small' with load_clip)
 from psljax import goal_store as gs
 from psljax.clip import CLIP_LOADERS, bundle_from_torch, encode_image, load_clip, register_clip_loader
 
