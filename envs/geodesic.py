@@ -29,7 +29,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 
 from envs.config import GRID_CELL, AgentConfig
-from envs.scene import Primitive, Scene, SceneObject
+from envs.scene import Primitive, Scene, SceneObject, primitive_bounds
 
 # Device value for "no path" (m); exactly representable in float16. Test reachability with
 # `field < UNREACHABLE`.
@@ -56,17 +56,6 @@ class Grid:
 # Footprints.
 
 
-def _bottom_z(p: Primitive) -> float:
-    """Lowest z of a primitive (m)."""
-    if p.kind == "box":
-        return p.pos[2] - p.size[2]
-    if p.kind == "cylinder":
-        return p.pos[2] - p.size[1]
-    if p.kind == "sphere":
-        return p.pos[2] - p.size[0]
-    return p.pos[2] - p.size[1] - p.size[0]  # capsule
-
-
 def _half_extent(p: Primitive) -> tuple[float, float]:
     """xy half extents of a primitive in its own yawed frame (round kinds: radius, radius)."""
     return (p.size[0], p.size[1]) if p.kind == "box" else (p.size[0], p.size[0])
@@ -74,7 +63,7 @@ def _half_extent(p: Primitive) -> tuple[float, float]:
 
 def blocks(p: Primitive, agent_height: float) -> bool:
     """True when the primitive reaches below the top of the agent (so the agent can hit it)."""
-    return _bottom_z(p) < agent_height
+    return primitive_bounds(p)[0][2] < agent_height
 
 
 def object_footprint(obj: SceneObject, agent_height: float | None = None) -> np.ndarray | None:
