@@ -187,9 +187,10 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     try:
         while done < total:
             t = time.time()
-            new_runner, metrics = compiled(runner, frozen)
+            # The call donates `runner`: rebind it at once, so that a Ctrl-C while the chunk is
+            # still computing (in device_get below) saves its result, not a deleted buffer.
+            runner, metrics = compiled(runner, frozen)
             metrics = ppo.episode_means(jax.device_get(metrics))
-            runner = new_runner
             sps = trainer.steps_per_update * len(metrics["loss/loss"]) / (time.time() - t)
             bad = first_nonfinite(metrics)
             if bad is not None:

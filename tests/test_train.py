@@ -1,8 +1,13 @@
 """train.py end to end on the tiny recipe (one real 2-room house, real NavEnv, tiny random CLIP):
 exact resume, learning beats a random policy, CLI overrides and bad inputs failing early."""
 import csv
+import glob
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -126,3 +131,41 @@ def test_nonfinite_loss_names_the_update():
     metrics = {"loss/loss": np.array([0.3, np.nan, 0.1]), "update_step": np.array([7, 8, 9])}
     assert train.first_nonfinite(metrics) == 8
     assert train.first_nonfinite({"loss/loss": np.array([0.3]), "update_step": np.array([7])}) is None
+
+
+def logged_rows(run_dir) -> int:
+    """Updates written to a run's metrics.csv so far (0 before its first write)."""
+    path = os.path.join(run_dir, "metrics.csv")
+    return max(0, len(open(path).read().splitlines()) - 1) if os.path.exists(path) else 0
+
+
+def test_ctrl_c_writes_a_final_checkpoint(tmp_path, cache_dir):
+    """SIGINT to a running `python train.py`: it exits cleanly after writing a checkpoint of the
+    latest state (no periodic checkpoint is due in this run), and the metrics logged so far stay."""
+    from conftest import _CACHE  # the suite's persistent compilation cache
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "train.py", "--config=configs/tiny.py", "--config.total_steps=100000000",
+           "--config.log.checkpoint_every=1000000000", f"--workdir={tmp_path}", "--name=sigint",
+           f"--cache-dir={cache_dir}", "--no-progress"]
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.abspath(_CACHE), PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("compile "):
+                break
+        run_dir = glob.glob(str(tmp_path / "sigint-*"))[0]
+        deadline = time.time() + 120
+        while time.time() < deadline and logged_rows(run_dir) < 2:
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    out = "".join(lines) + out
+    assert proc.returncode == 0, out[-3000:]
+    assert "interrupted: writing a final checkpoint" in out
+    logged = logged_rows(run_dir)
+    assert logged >= 2
+    assert checkpoint.latest_step(run_dir) >= logged
