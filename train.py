@@ -5,8 +5,9 @@
   python train.py --resume runs/default-20260101-120000    # continue exactly where it stopped
 
 Writes runs/<name>-<YYYYmmdd-HHMMSS>/ (config.json, metrics.csv, TensorBoard events, orbax
-checkpoints). The loop only calls the jitted `update_chunk`; Ctrl-C writes a final checkpoint; a
-non-finite loss stops training, naming the update, and keeps the last good checkpoint.
+checkpoints). The loop only calls the jitted `update_chunk`. Ctrl-C or SIGTERM ends the run after the
+chunk in flight with a final checkpoint (Ctrl-C twice leaves at once); a non-finite loss stops
+training, naming the update, and keeps the last good checkpoint.
 """
 from __future__ import annotations
 
@@ -18,7 +19,9 @@ import importlib.util
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 
 from ml_collections import ConfigDict
@@ -184,12 +187,11 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     next_ckpt = (math.floor(done / config.log.checkpoint_every) + 1) * config.log.checkpoint_every
     bar = tqdm(total=total, initial=int(done), unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
     last, t_train = {}, time.time()
+    stop = StopRequest()
     try:
-        while done < total:
+        while done < total and not stop.requested:
             t = time.time()
-            # The call donates `runner`: rebind it at once, so that a Ctrl-C while the chunk is
-            # still computing (in device_get below) saves its result, not a deleted buffer.
-            runner, metrics = compiled(runner, frozen)
+            runner, metrics = compiled(runner, frozen)  # donates the old runner
             metrics = ppo.episode_means(jax.device_get(metrics))
             sps = trainer.steps_per_update * len(metrics["loss/loss"]) / (time.time() - t)
             bad = first_nonfinite(metrics)
@@ -206,15 +208,40 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
             if done >= next_ckpt:
                 save(runner)
                 next_ckpt = (math.floor(done / config.log.checkpoint_every) + 1) * config.log.checkpoint_every
-    except KeyboardInterrupt:
-        print("interrupted: writing a final checkpoint")
+    except KeyboardInterrupt:  # a second Ctrl-C: leave at once
+        print("interrupted twice: leaving without a final checkpoint; the last periodic one is kept")
+        raise
     finally:
+        stop.restore()
         bar.close()
         log.close()
-    if not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(runner)):
-        save(runner)
+    save(runner)
+    if stop.requested:
+        print(f"interrupted: final checkpoint of update {int(runner.learner.update_step)} written")
     print(f"trained {done} steps in {time.time() - t_train:.1f}s; run dir {run_dir}")
     return runner, last
+
+
+class StopRequest:
+    """The first SIGINT or SIGTERM only sets `requested`; the loop ends after the chunk in flight and
+    checkpoints it (a signal landing mid-call would otherwise lose the donated state). A second
+    SIGINT raises KeyboardInterrupt as usual."""
+
+    def __init__(self):
+        self.requested = False
+        main = threading.current_thread() is threading.main_thread()  # handlers only install there
+        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+
+    def _handle(self, signum, frame):
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(f"interrupted ({signal.Signals(signum).name}): writing a final checkpoint after this chunk "
+              f"(Ctrl-C again to leave without one)", flush=True)
+
+    def restore(self):
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
 
 
 def first_nonfinite(metrics: dict) -> int | None:

@@ -165,7 +165,8 @@ def test_ctrl_c_writes_a_final_checkpoint(tmp_path, cache_dir):
         proc.kill()
     out = "".join(lines) + out
     assert proc.returncode == 0, out[-3000:]
-    assert "interrupted: writing a final checkpoint" in out
+    assert "interrupted (SIGINT): writing a final checkpoint" in out
+    assert "final checkpoint of update" in out
     logged = logged_rows(run_dir)
     assert logged >= 2
     assert checkpoint.latest_step(run_dir) >= logged
