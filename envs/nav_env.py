@@ -25,8 +25,9 @@ Episode handling lives inside `step`, so one render per step suffices:
 
 Goals: the caller supplies a goal-view table (`GoalViews`) for every pool goal of every house,
 e.g. the goal-view store's kept views with their CLIP embeddings (envs never imports the method).
-Each episode samples ONE valid view of its goal (the paper samples 4 of the 10 kept views per
-episode; one per episode is our simplification); the view's embedding is `obs["goal"]`, and its
+Each episode draws one valid view of its goal, uniformly (the paper gives an episode 4 of the 10
+kept views and its goal sensor shows one: each kept view has the same 1/10 chance either way, so
+we draw that view directly); the view's embedding is `obs["goal"]`, and its
 yaw/pitch is the goal orientation of the reward (ZSON: full rotation; PSL: yaw only).
 
 Observations: `rgb` (H, W, 3) uint8 (4x less rollout memory than float32; the renderer's [0, 1]

@@ -16,10 +16,11 @@ max_depth is a miss: depth = max_depth, primitive id -1, rgb = BACKGROUND. Floor
 ceiling (z = ceiling_height) are seen from between them; their primitive id is -1 too.
 
 Two passes per frame: (1) depth pass: the nearest hit's primitive per ray, as one integer min
-over hit keys (float bits of t with the primitive index in the low bits; `_hit_key`), then the
-exact t of that one primitive; (2) shading, once per pixel: the winner's parameters, normal,
-procedural material texture, Lambert + ambient + headlight lighting.
-The depth pass has three strategies, all exact (tests check they agree):
+over hit keys (float bits of t with the primitive index in the low bits; `_hit_key`), whose
+float part is the depth (within a relative 2^(index bits - 23), `_decode_key`); (2) shading, once
+per pixel: the winner's parameters, normal, procedural material texture, Lambert + ambient +
+headlight lighting.
+The depth pass has three strategies, all giving the same keys (tests check they agree):
   "brute"  every ray against every primitive, one fused min over P;
   "scan"   the same in chunks of `chunk` primitives with a running minimum (bounded memory);
   "cull"   (default) each image is cut into tiles; a primitive survives a tile if its oriented
@@ -186,7 +187,7 @@ def _hit_key(t, index, bits: int):
     """int32 key of hits t >= 0 (inf = none) at primitive `index`: the float bits of t, which order
     like t as integers, with the low `bits` mantissa bits replaced by the index. One integer min
     then gives the nearest hit and its primitive together (ties within a relative 2^(bits - 23)
-    go to the lower index); the winner's exact t is recomputed by `_winner_t`."""
+    go to the lower index); `_decode_key` splits it again."""
     return (jax.lax.bitcast_convert_type(t, jnp.int32) & ~((1 << bits) - 1)) | index
 
 
@@ -220,14 +221,15 @@ def _nearest_scan(pf, d, max_depth, chunk: int):
     return jax.lax.scan(body, init, (chunks, index))[0]
 
 
-def _winner_t(pf, d, key, max_depth):
-    """Primitive index (...,) and exact hit t (...,) (inf = none) of rays d (..., 3) from their key."""
-    p = pf["kind"].shape[0]
-    idx = key & ((1 << _key_bits(p)) - 1)
-    found = jax.lax.bitcast_convert_type(key & ~((1 << _key_bits(p)) - 1), jnp.float32) < jnp.inf
-    idx = jnp.where(found, idx, 0)
-    t = _ray_prim_t(jax.tree.map(lambda x: x[idx], pf), d[..., 0], d[..., 1], d[..., 2], max_depth)
-    return idx, jnp.where(found, t, jnp.inf)
+def _decode_key(key, p: int):
+    """Primitive index (...,) and hit t (...,) (inf = none) from nearest-hit keys over p primitives.
+    t is the key's float with its low index bits cleared: at most a relative 2^(bits - 23) short
+    of the exact hit (6e-5 for P < 512: under 0.6 mm at 10 m). Re-intersecting the winner for the exact t cost
+    3x the whole RGB-D render on CPU, as XLA copies that arithmetic into every shading fusion."""
+    mask = (1 << _key_bits(p)) - 1
+    t = jax.lax.bitcast_convert_type(key & ~mask, jnp.float32)
+    found = t < jnp.inf
+    return jnp.where(found, key & mask, 0), jnp.where(found, t, jnp.inf)
 
 
 def _tile_shape(height: int, width: int, tile: int) -> tuple[int, int]:
@@ -524,7 +526,7 @@ def _cast_batch(packed, position, yaw, pitch, *, height, width, hfov_deg, max_de
         key = jax.lax.cond(overflow, brute, lambda _: key, None)
     else:
         key = brute(None)
-    idx, t = jax.vmap(_winner_t, (0, 0, 0, None))(pf, d, key, max_depth)
+    idx, t = _decode_key(key, int(packed.kind.shape[-1]))
     t_floor, t_ceil = jax.vmap(_planes, (0, 0, 0, None))(position, d, packed.ceiling_height, max_depth)
     return t, idx, t_floor, t_ceil, d
 
