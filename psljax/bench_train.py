@@ -2,8 +2,8 @@
 
 Prints, for one config and env count, the compile time, the end-to-end training frames/s (env steps
 consumed per second by `update_chunk`: rendering, physics, CLIP, the learnable encoder and the PPO
-update) and the same run's env-only frames/s (a jitted scan of the vmapped NavEnv step with random
-actions, rollout_len steps), each the best of --repeats timed calls after a warm-up call.
+update) and the same run's env-only frames/s (a jitted scan of NavEnv.step_batch, the trainer's batched step,
+with random actions, rollout_len steps), each the best of --repeats timed calls after a warm-up call.
 Extra `--config.<key>=<value>` overrides apply as in train.py.
 """
 from __future__ import annotations
@@ -63,11 +63,11 @@ def main(argv=None) -> dict:
     @jax.jit
     def env_rollout(s, key):
         def step(s, k):
-            s = jax.vmap(ex.env.step)(s, jax.random.randint(k, (n,), 0, ex.env.action_size))
+            s = ex.env.step_batch(s, jax.random.randint(k, (n,), 0, ex.env.action_size))
             return s, s.reward
         return jax.lax.scan(step, s, jax.random.split(key, t_len))
 
-    env_state = jax.block_until_ready(jax.jit(jax.vmap(ex.env.reset))(jax.random.split(jax.random.key(1), n)))
+    env_state = jax.block_until_ready(jax.jit(ex.env.reset_batch)(jax.random.split(jax.random.key(1), n)))
     env_state = jax.block_until_ready(env_rollout(env_state, jax.random.key(2))[0])
     env_s = _best(lambda: jax.block_until_ready(env_rollout(env_state, jax.random.key(3))), args.repeats)
 
