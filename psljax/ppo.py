@@ -249,6 +249,15 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     replicated = NamedSharding(mesh, P())
     sharded = NamedSharding(mesh, P("data"))
 
+    # NavEnv steps a batch with one render call (under vmap, the renderer's lax.cond would run its
+    # brute-force branch as well); with several devices each one steps its own shard, so that the
+    # renderer's batch-wide work list stays on its device.
+    step_batch = getattr(env, "step_batch", None) or jax.vmap(env.step)
+    reset_batch = getattr(env, "reset_batch", None) or jax.vmap(env.reset)
+    if mesh.size > 1:
+        step_batch, reset_batch = (jax.shard_map(f, mesh=mesh, in_specs=P("data"), out_specs=P("data"),
+                                                 check_vma=False) for f in (step_batch, reset_batch))
+
     def to_float(frames):
         return frames.astype(jnp.float32) / 255.0 if frames.dtype == jnp.uint8 else frames.astype(jnp.float32)
 
@@ -281,7 +290,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
 
     def init(key, frozen) -> Runner:
         k_env, k_par, k_run = jax.random.split(key, 3)
-        actors = Actors(jax.vmap(env.reset)(jax.random.split(k_env, n)), agent.initial_carry(n),
+        actors = Actors(reset_batch(jax.random.split(k_env, n)), agent.initial_carry(n),
                         jnp.zeros((n,), jnp.int32), jnp.ones((n,), bool), jnp.zeros((n,), jnp.float32))
         obs = observe(frozen, actors.env_state.obs, actors.prev_action, actors.first)
         inputs = agent_inputs(jax.tree.map(lambda a: a[None], obs),
@@ -296,7 +305,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
             obs, aug_key, carry, logits, value = act(params, frozen, a, k_aug)
             action = jax.random.categorical(k_act, logits).astype(jnp.int32)
             logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
-            s = jax.vmap(env.step)(a.env_state, action)
+            s = step_batch(a.env_state, action)
             done = s.done > 0
             trunc = jnp.logical_and(done, s.info["truncation"] > 0)
             ep_return = a.ep_return + s.reward
