@@ -12,7 +12,7 @@ from configs.base import base_config
 def get_config():
     c = base_config()
     c.name = "default"
-    c.total_steps = 60_000
+    c.total_steps = 150_000
     c.agent.update(encoder="resnet9", encoder_width=8, encoder_groups=4, encoder_size=32,
                    spm_hidden=(128,), spm_out=128, core_hidden=128, core_layers=1)
     c.clip.update(name="psljax/world-small", pretrained=None)

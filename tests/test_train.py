@@ -83,10 +83,10 @@ def test_training_beats_a_random_policy(tmp_path, cache_dir):
 
     @jax.jit
     def random_success(key):
-        states = jax.vmap(env.reset)(jax.random.split(key, n))
+        states = env.reset_batch(jax.random.split(key, n))
 
         def step(s, k):
-            s = jax.vmap(env.step)(s, jax.random.randint(k, (n,), 0, env.action_size))
+            s = env.step_batch(s, jax.random.randint(k, (n,), 0, env.action_size))
             return s, (s.done, s.metrics["success"])
         _, (done, succ) = jax.lax.scan(step, states, jax.random.split(key, steps))
         return jnp.sum(done * succ) / jnp.sum(done)
