@@ -67,9 +67,9 @@ def test_checkpoint_of_another_architecture_is_refused_before_building(tmp_path,
 
 def test_training_beats_a_random_policy(tmp_path, cache_dir):
     """ImageNav on one small house (goals 1-2.5 m away): the sampled policy's success over the last
-    32 of 160 updates clearly beats uniformly random actions on the same env (fixed seeds)."""
+    32 of 320 updates clearly beats uniformly random actions on the same env (fixed seeds)."""
     config = get_config()
-    config.total_steps = 160 * config.ppo.num_envs * config.ppo.rollout_len
+    config.total_steps = 320 * config.ppo.num_envs * config.ppo.rollout_len
     train.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
     with open(tmp_path / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
@@ -93,8 +93,8 @@ def test_training_beats_a_random_policy(tmp_path, cache_dir):
 
     random = float(random_success(jax.random.key(1)))
     print(f"success: trained {trained:.3f}, random {random:.3f}")
-    # measured (2-core CPU, seeds fixed): trained 0.102, random 0.038
-    assert trained > max(2.0 * random, random + 0.04), (trained, random)
+    # measured (2-core CPU, seeds fixed): trained 0.153, random 0.038 (0.104 after 160 updates)
+    assert trained > max(2.5 * random, random + 0.06), (trained, random)
 
 
 def test_cli_overrides_and_variants():
