@@ -229,8 +229,9 @@ class StopRequest:
 
     def __init__(self):
         self.requested = False
-        main = threading.current_thread() is threading.main_thread()  # handlers only install there
-        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():  # handlers only install there
+            self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def _handle(self, signum, frame):
         if self.requested and signum == signal.SIGINT:

@@ -224,8 +224,9 @@ def _nearest_scan(pf, d, max_depth, chunk: int):
 def _decode_key(key, p: int):
     """Primitive index (...,) and hit t (...,) (inf = none) from nearest-hit keys over p primitives.
     t is the key's float with its low index bits cleared: at most a relative 2^(bits - 23) short
-    of the exact hit (6e-5 for P < 512: under 0.6 mm at 10 m). Re-intersecting the winner for the exact t cost
-    3x the whole RGB-D render on CPU, as XLA copies that arithmetic into every shading fusion."""
+    of the exact hit (6e-5 for P < 512: under 0.6 mm at 10 m). Re-intersecting the winner for
+    the exact t cost 3x the whole RGB-D render on CPU, as XLA copies that arithmetic into every
+    shading fusion."""
     mask = (1 << _key_bits(p)) - 1
     t = jax.lax.bitcast_convert_type(key & ~mask, jnp.float32)
     found = t < jnp.inf

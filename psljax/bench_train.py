@@ -2,8 +2,9 @@
 
 Prints, for one config and env count, the compile time, the end-to-end training frames/s (env steps
 consumed per second by `update_chunk`: rendering, physics, CLIP, the learnable encoder and the PPO
-update) and the same run's env-only frames/s (a jitted scan of NavEnv.step_batch, the trainer's batched step,
-with random actions, rollout_len steps), each the best of --repeats timed calls after a warm-up call.
+update) and the same run's env-only frames/s (a jitted scan of NavEnv.step_batch, the trainer's
+batched step, with random actions, rollout_len steps), each the best of --repeats timed calls after
+a warm-up call.
 Extra `--config.<key>=<value>` overrides apply as in train.py.
 """
 from __future__ import annotations
