@@ -708,6 +708,67 @@ def bench(num_envs=(64,), sizes=(32, 64), methods=METHODS, depth_only=(False, Tr
     return rows
 
 
+def bench_mjx_peer(num_envs: int = 64, size: int = 64, repeats: int = 3, hfov_deg: float = 79.0,
+                   max_depth: float = 10.0, seed: int = 0) -> dict:
+    """Depth of one generated house (seed `seed`) from our culled caster beside MuJoCo MJX's own
+    `mjx.ray`, vmapped over every pixel of the same `num_envs` cameras. Prints and returns
+    frames/s of both and the share of pixels whose depths agree within 1 cm; `mjx.ray` skips
+    cylinders, so the share of our pixels that see a cylinder is printed too."""
+    import mujoco
+    from mujoco import mjx
+
+    from envs.mjcf import GROUP_PLANES, GROUP_VISUAL, scene_to_mjcf
+    from envs.scene import generate_house, stack_scenes
+
+    scene = generate_house(seed)
+    packed = jax.device_put(stack_scenes([scene]))
+    idx, pos, yaw, pitch = (jax.device_put(x) for x in _bench_cameras([scene], num_envs, seed))
+    model = mujoco.MjModel.from_xml_string(scene_to_mjcf(scene))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    m, d = mjx.put_model(model), mjx.put_data(model, data)
+    group = tuple(int(g in (GROUP_VISUAL, GROUP_PLANES)) for g in range(6))
+
+    @jax.jit
+    def mjx_depth(pos, yaw, pitch):
+        rays = jax.vmap(functools.partial(pixel_rays, height=size, width=size, hfov_deg=hfov_deg))(yaw, pitch)
+        norm = jnp.linalg.norm(rays, axis=-1)
+        o = jnp.broadcast_to(pos[:, None, None], rays.shape).reshape(-1, 3)
+        dist, _ = jax.vmap(lambda p, v: mjx.ray(m, d, p, v, group))(o, (rays / norm[..., None]).reshape(-1, 3))
+        z = dist.reshape(norm.shape) / norm
+        return jnp.where((dist >= 0) & (z <= max_depth), z, max_depth)
+
+    ours = functools.partial(render_depth_batch, height=size, width=size, hfov_deg=hfov_deg, max_depth=max_depth,
+                             return_ids=True)
+    out = {}
+    for name, fn in (("psljax cull", lambda: ours(packed, idx, pos, yaw, pitch)),
+                     ("mjx.ray vmapped", lambda: mjx_depth(pos, yaw, pitch))):
+        t0 = time.perf_counter()
+        res = jax.block_until_ready(fn())
+        compile_s = time.perf_counter() - t0
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            times.append(time.perf_counter() - t0)
+        out[name] = dict(result=res, compile_s=compile_s, frames_per_s=num_envs / float(np.median(times)))
+    (depth, prim_id), ref = out["psljax cull"]["result"], np.asarray(out["mjx.ray vmapped"]["result"])
+    kinds = np.asarray(packed.kind[0])
+    prim_id = np.asarray(prim_id)
+    cyl = (prim_id >= 0) & (kinds[np.maximum(prim_id, 0)] == CYLINDER)
+    agree = np.abs(np.asarray(depth) - ref) <= 0.01
+    row = dict(B=num_envs, size=size, P=len(scene.primitives), ours_frames_per_s=out["psljax cull"]["frames_per_s"],
+               mjx_frames_per_s=out["mjx.ray vmapped"]["frames_per_s"], agree_1cm=float(agree.mean()),
+               agree_1cm_non_cylinder=float(agree[~cyl].mean()), cylinder_pixels=float(cyl.mean()))
+    print(f"peer mjx.ray, house {seed} ({row['P']} primitives), B = {num_envs}, {size}x{size} depth: ours "
+          f"{row['ours_frames_per_s']:.0f} frames/s (compile {out['psljax cull']['compile_s']:.1f} s), mjx.ray "
+          f"{row['mjx_frames_per_s']:.0f} frames/s (compile {out['mjx.ray vmapped']['compile_s']:.1f} s), ratio "
+          f"{row['ours_frames_per_s'] / row['mjx_frames_per_s']:.1f}x; depth within 1 cm on "
+          f"{100 * row['agree_1cm']:.2f} % of pixels ({100 * row['agree_1cm_non_cylinder']:.2f} % of non-cylinder "
+          f"pixels); {100 * row['cylinder_pixels']:.2f} % of pixels see a cylinder", flush=True)
+    return row
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m envs.render", description=__doc__.splitlines()[0])
     ap.add_argument("--bench", action="store_true", help="time the renderer and print a table")
@@ -722,12 +783,21 @@ def main(argv=None) -> None:
     ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--rgb-only", action="store_true", help="skip the depth-only rows")
     ap.add_argument("--png", help="also save one 128x128 frame of the first camera here")
+    ap.add_argument("--peer-mjx", type=int, default=0, metavar="B",
+                    help="also time vmapped mjx.ray on B cameras of house 0 beside our caster (depth)")
+    ap.add_argument("--json", help="write the bench rows here as JSON")
     args = ap.parse_args(argv)
     if not args.bench and not args.png:
         ap.error("nothing to do: pass --bench and/or --png PATH")
     if args.bench:
-        bench(args.num_envs, args.size, args.methods, (False,) if args.rgb_only else (False, True), args.houses,
-              args.repeats, k=args.k, tile=args.tile, chunk=args.chunk, budget=args.budget)
+        rows = bench(args.num_envs, args.size, args.methods, (False,) if args.rgb_only else (False, True),
+                     args.houses, args.repeats, k=args.k, tile=args.tile, chunk=args.chunk, budget=args.budget)
+        peers = [bench_mjx_peer(args.peer_mjx, size, args.repeats) for size in args.size] if args.peer_mjx else []
+        if args.json:
+            import json
+
+            with open(args.json, "w") as f:
+                json.dump({"device": jax.devices()[0].device_kind, "rows": rows, "peer_mjx": peers}, f, indent=1)
     if args.png:
         from envs.scene import generate_house
 

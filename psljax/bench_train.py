@@ -37,10 +37,13 @@ def main(argv=None) -> dict:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--cache-dir", default=".cache")
     p.add_argument("--json", default="", help="also write the figures to this file")
+    p.add_argument("--random-clip", action="store_true", help="random CLIP weights (clip.pretrained=None; offline)")
     args = p.parse_args([a for a in argv if not a.startswith("--config.")])
     config = train.apply_overrides(train.load_config_file(args.config), [a for a in argv if a.startswith("--config.")])
     if args.num_envs:
         config.ppo.num_envs = args.num_envs
+    if args.random_clip:
+        config.clip.pretrained = None
     n, t_len = config.ppo.num_envs, config.ppo.rollout_len
 
     ex = experiment.build(config, args.cache_dir)

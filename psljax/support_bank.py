@@ -317,6 +317,23 @@ def benchmark(num_bank: int = 100_000, dim: int = 1024, batch_sizes=(1, 16, 64, 
     return rows
 
 
+def copy_bandwidth(num_bank: int = 100_000, dim: int = 1024, dtype=jnp.float16, repeats: int = 5) -> dict:
+    """The card's measured bandwidth on the same bank, as peers of `benchmark`'s GB/s: a jitted copy
+    (bank + 1, bytes read plus written) and a column sum (bytes read once, as retrieval reads them)."""
+    bank = jax.random.normal(jax.random.PRNGKey(1), (num_bank, dim)).astype(dtype)
+    nbytes = num_bank * dim * jnp.dtype(dtype).itemsize
+    out = {}
+    for name, fn, moved in (("copy_gb_per_s", jax.jit(lambda b: b + 1), 2 * nbytes),
+                            ("read_gb_per_s", jax.jit(lambda b: b.sum(0, dtype=jnp.float32)), nbytes)):
+        fn(bank).block_until_ready()
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            r = fn(bank)
+        r.block_until_ready()
+        out[name] = moved / ((time.perf_counter() - t0) / repeats) / 1e9
+    return out
+
+
 def _main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--bench", action="store_true", help="time retrieval against a random bank")
@@ -336,8 +353,11 @@ def _main(argv=None) -> None:
     print(f"{'batch':>6} {'ms/batch':>10} {'queries/s':>12} {'bank GB/s':>10}")
     for r in rows:
         print(f"{r['batch']:>6} {r['seconds'] * 1e3:>10.2f} {r['queries_per_s']:>12.1f} {r['bank_gb_per_s']:>10.1f}")
-    if dev.platform == "gpu":
-        print("compare GB/s with the card's HBM bandwidth (H100 SXM ~3350 GB/s, H200 ~4800 GB/s)")
+    peer = copy_bandwidth(args.num_bank, args.dim, jnp.dtype(args.dtype))
+    print(f"same card, same bank: copy {peer['copy_gb_per_s']:.1f} GB/s (read + write), column sum "
+          f"{peer['read_gb_per_s']:.1f} GB/s (read); best retrieval = "
+          f"{100 * max(r['bank_gb_per_s'] for r in rows) / peer['read_gb_per_s']:.0f} % of the read figure, "
+          f"{100 * max(r['bank_gb_per_s'] for r in rows) / peer['copy_gb_per_s']:.0f} % of the copy figure")
 
 
 if __name__ == "__main__":

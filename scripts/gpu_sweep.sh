@@ -18,11 +18,12 @@ N=${NUM_ENVS:-4096}
 [ $# -gt 0 ] || set -- render env
 for s in "$@"; do
   case $s in
-    render) run render "${T_RENDER:-75}" python3 -m envs.render --bench --num-envs "$N" --size 64 128 --methods cull --repeats 3 ;;
+    render) run render "${T_RENDER:-120}" python3 -m envs.render --bench --num-envs "$N" --size 64 128 --methods cull --repeats 3 --peer-mjx "${PEER_B:-256}" --json "$OUT/render.json" ;;
     physics) run physics 60 python3 -m envs.physics --num-envs "$N" --steps 50 ;;
     env) run env "${T_ENV:-90}" python3 -m envs.bench --num-envs "$N" --size 64 --out "$OUT/env.json" ;;
     clip) run clip 120 python3 -m psljax.clip.bench --json "$OUT/clip.json" ;;
     bank) run bank 60 python3 -m psljax.support_bank --bench --num-bank 100000 --dim 1024 ;;
-    train) run train 120 python3 -m psljax.bench_train --num-envs 1024 --json "$OUT/train.json" ;;
+    train) run train "${T_TRAIN:-150}" python3 -m psljax.bench_train --num-envs "$N" --config.env.image_size=64 --json "$OUT/train.json" ;;
+    train_psl) run train_psl "${T_PSL:-150}" python3 -m psljax.bench_train --config configs/psl.py --random-clip --num-envs "${PSL_ENVS:-1024}" --repeats 2 --config.env.houses=train:4 --config.env.num_goals=4 --config.store.num_yaws=4 --config.store.num_keep=2 --config.ppo.updates_per_chunk=2 --json "$OUT/train_psl.json" ;;
   esac
 done
