@@ -18,6 +18,8 @@ def base_config() -> ConfigDict:
         kind="psl",                        # psl | zson | semantic_only | layout_only
         encoder="resnet50", encoder_width=32, encoder_groups=16, encoder_size=128,
         embed_dim=128,                     # z_O: ResNet -> 128 linear
+        encoder_pool="gap",                # gap | spatial (habitat ResNetEncoder compression + flatten)
+        spm_product=False,                 # departure: SPM also reads z_S * z_G
         spm_hidden=(1024,), spm_out=1024,  # SPM output 1024: best of {256, 1024, 2048} (paper ablation)
         action_embed=32, core="lstm", core_hidden=512, core_layers=2,
         dtype="float32",
@@ -30,6 +32,7 @@ def base_config() -> ConfigDict:
         num_goals=32,                      # goal pool per house
         goal_seed=0,
         reward_type="psl",                 # psl: yaw-only angle terms (PRR); zson: full rotation
+        angle_reward="gated",              # gated: 1[d_t <= 1](theta_{t-1} - theta_t) (ZSON default); atg_fix
         max_steps=500,
         image_size=128,                    # rendered square frame (px); CLIP resizes to its own size
         hfov_deg=79.0,
@@ -49,6 +52,7 @@ def base_config() -> ConfigDict:
         entropy_coef=0.01, value_coef=0.5,
         lr=2.25e-4, adam_eps=1e-5, weight_decay=1e-6, max_grad_norm=0.2,
         normalize_advantages=False,
+        truncation="bootstrap",            # time limit: bootstrap from V(s_t) | terminal (habitat)
         updates_per_chunk=10,              # updates per compiled chunk (one host round trip)
     ))
     c.augment = ConfigDict(dict(enabled=True, jitter=0.3, pad=4))

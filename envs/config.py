@@ -73,6 +73,7 @@ class TaskConfig:
     slack_reward: float = -0.01       # -gamma_delay
     min_geodesic: float = 1.0         # m, ImageNav episode sampling
     max_geodesic: float = 10.0        # m
+    angle_reward: str = "gated"       # envs.rewards.ANGLE_REWARDS
 
     def __post_init__(self):
         _check(isinstance(self.max_steps, int) and self.max_steps > 0, "task", "max_steps", self.max_steps,
@@ -82,6 +83,8 @@ class TaskConfig:
                "in (0, 180]")
         _check(0 <= self.min_geodesic < self.max_geodesic, "task", "min_geodesic", self.min_geodesic,
                "in [0, max_geodesic)")
+        _check(self.angle_reward in ("gated", "atg_fix"), "task", "angle_reward", self.angle_reward,
+               "'gated' or 'atg_fix'")
 
 
 # ObjectNav / InstanceNav success radius around a viewpoint (REFERENCE.md).

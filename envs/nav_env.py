@@ -253,8 +253,8 @@ class NavEnv(brax.envs.base.Env):
     def _distance(self, house, goal, xy):
         return episodes.distance_to_goal(self.houses.space, house, goal, xy)
 
-    def _angle(self, yaw, pitch, episode: Episode):
-        return rewards.angle_to_goal(self.reward_type, yaw, pitch, episode.goal_yaw, episode.goal_pitch)
+    def _angle(self, yaw, episode: Episode):
+        return rewards.angle_to_goal(self.reward_type, yaw, episode.goal_yaw, episode.goal_pitch)
 
     def _new_episode(self, key):
         """Sample a house, a start pose and a goal view: (xy, yaw, pitch, Episode)."""
@@ -267,7 +267,7 @@ class NavEnv(brax.envs.base.Env):
         pitch = jnp.zeros((), jnp.float32)
         goal_yaw, goal_pitch = gv.yaw[house, goal, view], gv.pitch[house, goal, view]
         distance = self._distance(house, goal, xy)
-        angle = rewards.angle_to_goal(self.reward_type, yaw, pitch, goal_yaw, goal_pitch)
+        angle = rewards.angle_to_goal(self.reward_type, yaw, goal_yaw, goal_pitch)
         episode = Episode(house=house, goal=goal, view=view, goal_xy=self.houses.space.goal_xy[house, goal],
                           goal_yaw=goal_yaw, goal_pitch=goal_pitch, distance=distance, angle=angle,
                           stats=metrics.EpisodeStats.start(distance))
@@ -316,7 +316,7 @@ class NavEnv(brax.envs.base.Env):
         pose = physics.AgentPose(xy=state.agent_xy, yaw=state.agent_yaw, pitch=state.camera_pitch)
         pose, collided = physics.move_agent(self.mjx_model, geoms, pose, action, self.agent)
         distance = self._distance(ep.house, ep.goal, pose.xy)
-        angle = self._angle(pose.yaw, pose.pitch, ep)
+        angle = self._angle(pose.yaw, ep)
         stop = action == STOP
         reward, terms = rewards.imagenav_reward(self.task, stop, distance, ep.distance, angle, ep.angle)
         stats = ep.stats.update(state.agent_xy, pose.xy, collided)

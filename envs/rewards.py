@@ -1,17 +1,20 @@
 """ImageNav rewards: ZSON's exact view matching and PSL's perspective-relaxed reward (paper Eq. 2).
 
 Per step t, with d the geodesic distance to the goal (m) and theta the angle to the goal view:
-  r = 5*1[success] + 5*1[success and theta_t < 25 deg] + (d_{t-1} - d_t)
-      + (phi_{t-1} - phi_t) - 0.01,        phi_t = theta_t if d_t <= 1 m else pi
+  r = 5*1[success] + 5*1[success and theta_t < 25 deg] + (d_{t-1} - d_t) + angle_t - 0.01
 success = STOP called with d_t < 1 m (habitat's TrainSuccess: the success terms are paid on the STOP
-step, which ends the episode). phi is ZSON's `USE_ATG_FIX` form of the brief's
-1[d_t <= 1]*(theta_{t-1} - theta_t): outside the 1 m disc the angle counts as pi, so entering the
-disc pays (pi - theta), leaving it costs as much, and no loop through the disc's edge earns reward.
+step, which ends the episode). The angle term has two forms (TaskConfig.angle_reward):
+  "gated"   angle_t = 1[d_t <= 1 m] (theta_{t-1} - theta_t): REFERENCE.md's formula and ZSON's
+            training default (its `USE_ATG_FIX` off); entering the disc pays nothing;
+  "atg_fix" angle_t = phi_{t-1} - phi_t, phi_t = theta_t if d_t <= 1 m else pi: ZSON's
+            `USE_ATG_FIX`; entering the disc pays (pi - theta), leaving it costs as much, so no
+            loop through the disc's edge earns reward.
 ZSON's `ATG_REWARD_DISTANCE` equals its success distance (1.0 m); we use `success_distance` for both.
 
-theta: ZSON ('zson') compares the full camera orientation, the angle of the rotation between the
-agent's camera frame and the goal view's (yaw and pitch, habitat's `angle_between_quaternions`);
-PSL ('psl') compares yaw only (pitch ignored). With equal pitches the two agree exactly.
+theta: ZSON ('zson') compares the agent's body rotation with the goal view's full orientation
+(habitat's `AngleToGoal`: the body never pitches, so tilting the camera changes nothing; a goal
+view with pitch keeps its pitch in the angle); PSL ('psl') compares yaw only. With goal views at
+pitch 0 the two agree exactly.
 """
 from __future__ import annotations
 
@@ -51,17 +54,22 @@ def rotation_angle(yaw_a, pitch_a, yaw_b, pitch_b):
     return 2.0 * jnp.arctan2(jnp.linalg.norm(vec, axis=-1), jnp.abs(w))
 
 
-def angle_to_goal(reward_type: str, yaw, pitch, goal_yaw, goal_pitch):
-    """theta (rad): full camera-rotation angle for 'zson', yaw difference only for 'psl'."""
+def angle_to_goal(reward_type: str, yaw, goal_yaw, goal_pitch):
+    """theta (rad) between the agent's body (yaw; bodies do not pitch) and the goal view: the full
+    rotation to the goal view's (yaw, pitch) for 'zson', the yaw difference only for 'psl'."""
+    zero = jnp.zeros_like(jnp.asarray(yaw, jnp.float32))
     if check_reward_type(reward_type) == "psl":
-        zero = jnp.zeros_like(jnp.asarray(pitch, jnp.float32))
         return rotation_angle(yaw, zero, goal_yaw, zero)
-    return rotation_angle(yaw, pitch, goal_yaw, goal_pitch)
+    return rotation_angle(yaw, zero, goal_yaw, goal_pitch)
 
 
-def shaped_angle(distance, angle, task: TaskConfig):
-    """phi = theta inside the disc d <= success_distance, pi outside (ZSON's ATG fix)."""
-    return jnp.where(distance <= task.success_distance, angle, jnp.pi)
+def angle_term(distance, prev_distance, angle, prev_angle, task: TaskConfig):
+    """The angle reward of one step (module docstring), by `task.angle_reward`."""
+    inside = distance <= task.success_distance
+    if task.angle_reward == "gated":
+        return jnp.where(inside, jnp.asarray(prev_angle, jnp.float32) - angle, 0.0)
+    inside_before = prev_distance <= task.success_distance
+    return jnp.where(inside_before, prev_angle, jnp.pi) - jnp.where(inside, angle, jnp.pi)
 
 
 def imagenav_reward(task: TaskConfig, stop, distance, prev_distance, angle, prev_angle):
@@ -75,7 +83,7 @@ def imagenav_reward(task: TaskConfig, stop, distance, prev_distance, angle, prev
         "success": task.success_reward * succ,
         "angle_success": task.angle_success_reward * succ * facing,
         "distance": jnp.asarray(prev_distance, jnp.float32) - distance,
-        "angle": shaped_angle(prev_distance, prev_angle, task) - shaped_angle(distance, angle, task),
+        "angle": angle_term(distance, prev_distance, angle, prev_angle, task),
         "slack": jnp.full_like(succ, task.slack_reward),
     }
     return sum(terms.values()), terms

@@ -428,8 +428,8 @@ def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, b
 # ----------------------------------------------------------------------------------------------
 # Runs: checkpoints, goals and datasets of a run made by train.py.
 
-DEFAULT_EPISODES = 24     # episodes of a dataset generated for a run without one
-DEFAULT_VAL_HOUSES = 4    # held-out val houses it is generated from
+DEFAULT_EPISODES = 200    # episodes of a dataset generated for a run without one
+DEFAULT_VAL_HOUSES = 10   # held-out val houses it is generated from
 
 
 class RunAgent(NamedTuple):

@@ -68,7 +68,8 @@ def parse_houses(spec: str) -> list[int]:
 
 def task_config(config) -> TaskConfig:
     e = config.env
-    return TaskConfig(max_steps=int(e.max_steps), min_geodesic=float(e.min_geodesic), max_geodesic=float(e.max_geodesic))
+    return TaskConfig(max_steps=int(e.max_steps), min_geodesic=float(e.min_geodesic), max_geodesic=float(e.max_geodesic),
+                      angle_reward=str(e.angle_reward))
 
 
 def camera_config(config) -> CameraConfig:

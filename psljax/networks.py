@@ -74,7 +74,7 @@ class BottleneckBlock(nn.Module):
 
 
 class ResNet(nn.Module):
-    """GroupNorm ResNet: (N, H, W, C) -> (N, C_out) global-average-pooled features.
+    """GroupNorm ResNet: (N, H, W, C) -> (N, h, w, C_out), the last stage's feature map.
 
     Stage i has `stage_sizes[i]` blocks of width `width * 2**i` (x4 for bottlenecks); the stem is
     a stride-2 3x3 conv followed by a stride-2 max pool, as in ResNet but with a 3x3 kernel since
@@ -96,7 +96,7 @@ class ResNet(nn.Module):
             for j in range(n_blocks):
                 x = self.block(self.width * 2**i, strides=2 if i > 0 and j == 0 else 1,
                                groups=self.groups, dtype=self.dtype)(x)
-        return jnp.mean(x, axis=(1, 2)).astype(jnp.float32)
+        return x
 
 
 ResNet9 = partial(ResNet, stage_sizes=(1, 1, 1, 1), block=BasicBlock)
@@ -117,8 +117,17 @@ def sobel(rgb: jax.Array) -> jax.Array:
     return jnp.sqrt(gx**2 + gy**2 + 1e-12)
 
 
+ENCODER_POOLS = ("gap", "spatial")
+SPATIAL_FEATURES = 2048   # habitat-baselines ResNetEncoder: the compressed map holds about 2048 values
+
+
 class ObservationEncoder(nn.Module):
-    """Learnable image encoder: resize to `image_size`, ResNet, Linear -> `out_dim` (z_O), ReLU.
+    """Learnable image encoder z_O: resize to `image_size`, ResNet, then one of
+      pool = "spatial" (habitat-baselines' ResNetEncoder, as in ZSON and PSL): a 3x3 conv compresses
+               the (h, w, C) map to round(2048 / (h w)) channels, GroupNorm, ReLU, flatten, Linear
+               -> `out_dim` with no activation (PSL's layout embedding), so where things are in the
+               frame survives;
+      pool = "gap": global average pool, Linear -> `out_dim`, ReLU (position in the frame is lost).
 
     rgb (N, H, W, C) in [0, 1] -> (N, out_dim). Inputs are normalised per channel to mean 0.5.
     """
@@ -128,6 +137,7 @@ class ObservationEncoder(nn.Module):
     groups: int = 8
     image_size: int = 64
     out_dim: int = 128
+    pool: str = "gap"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -136,7 +146,12 @@ class ObservationEncoder(nn.Module):
             rgb = jax.image.resize(rgb, (rgb.shape[0], self.image_size, self.image_size, rgb.shape[-1]),
                                    "bilinear")
         x = RESNETS[self.arch](width=self.width, groups=self.groups, dtype=self.dtype)((rgb - 0.5) / 0.25)
-        return nn.relu(nn.Dense(self.out_dim)(x))
+        if self.pool == "gap":
+            return nn.relu(nn.Dense(self.out_dim)(jnp.mean(x, axis=(1, 2)).astype(jnp.float32)))
+        channels = max(self.groups, round(SPATIAL_FEATURES / (x.shape[1] * x.shape[2]) / self.groups) * self.groups)
+        x = nn.Conv(channels, (3, 3), use_bias=False, dtype=self.dtype, name="compression")(x)
+        x = nn.relu(nn.GroupNorm(num_groups=self.groups, dtype=self.dtype)(x))
+        return nn.Dense(self.out_dim)(x.reshape(x.shape[0], -1).astype(jnp.float32))
 
 
 class MLP(nn.Module):
@@ -189,8 +204,10 @@ class AgentConfig:
     encoder_groups: int = 8
     encoder_size: int = 64
     embed_dim: int = 128            # z_O
+    encoder_pool: str = "gap"       # ObservationEncoder.pool
     spm_hidden: tuple = (1024,)
     spm_out: int = 1024             # z_SP; paper ablation best of {256, 1024, 2048}
+    spm_product: bool = False       # departure: SPM also reads z_S * z_G (a linear layer can then sum it to the cosine)
     action_embed: int = 32
     core: str = "lstm"
     core_hidden: int = 512
@@ -201,6 +218,7 @@ class AgentConfig:
         checks = [
             ("kind", self.kind in AGENT_KINDS, f"one of {AGENT_KINDS}"),
             ("encoder", self.encoder in RESNETS, f"one of {tuple(RESNETS)}"),
+            ("encoder_pool", self.encoder_pool in ENCODER_POOLS, f"one of {ENCODER_POOLS}"),
             ("core", self.core in ("lstm", "gru"), "'lstm' or 'gru'"),
             ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
             ("encoder_width", self.encoder_width % self.encoder_groups == 0,
@@ -247,7 +265,7 @@ class NavAgent(nn.Module):
     def _encoder(self, name):
         c = self.cfg
         return ObservationEncoder(c.encoder, c.encoder_width, c.encoder_groups, c.encoder_size,
-                                  c.embed_dim, jnp.dtype(c.dtype), name=name)
+                                  c.embed_dim, c.encoder_pool, jnp.dtype(c.dtype), name=name)
 
     @nn.compact
     def __call__(self, obs, carry):
@@ -257,7 +275,9 @@ class NavAgent(nn.Module):
         flat = lambda x: x.reshape((t * b,) + x.shape[2:])  # noqa: E731
         goal = flat(obs["goal"]) if "goal" in c.inputs else None
         if c.kind == "psl":
-            z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate([flat(obs["z_s"]), goal], -1))
+            z_s = flat(obs["z_s"])
+            spm_in = [z_s, goal, z_s * goal] if c.spm_product else [z_s, goal]
+            z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate(spm_in, -1))
             feats = [z_sp, self._encoder("encoder")(flat(obs["rgb"]))]
         elif c.kind == "zson":
             feats = [self._encoder("encoder")(flat(obs["rgb"])), goal]

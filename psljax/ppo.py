@@ -42,6 +42,8 @@ from psljax import augment as augment_lib
 from psljax import networks
 
 
+TRUNCATIONS = ("bootstrap", "terminal")  # ppo.truncation: how a time-limit step's value target ends
+
 
 # ----------------------------------------------------------------------------- pure PPO pieces
 def gae(reward, value, done, truncation, bootstrap_value, last_value, gamma: float, lam: float):
@@ -177,6 +179,8 @@ def check_config(config, num_devices: int) -> None:
         raise ValueError(f"ppo.num_minibatches = {p.num_minibatches} does not divide the "
                          f"{per_device} environments on each of {num_devices} devices "
                          f"(ppo.num_envs = {p.num_envs})")
+    if p.truncation not in TRUNCATIONS:
+        raise ValueError(f"ppo.truncation = {p.truncation!r}: must be one of {TRUNCATIONS}")
     if not (0 < p.gamma <= 1 and 0 <= p.gae_lambda <= 1):
         raise ValueError(f"ppo.gamma = {p.gamma}, ppo.gae_lambda = {p.gae_lambda}: must be in (0, 1] and [0, 1]")
 
@@ -331,8 +335,10 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         k_roll, k_last = jax.random.split(key)
         actors, traj, stats = rollout(params, frozen, actors, k_roll)
         last_value = act(params, frozen, actors, k_last)[4]
-        # NavEnv keeps no terminal observation: a truncated step bootstraps from its own V(s_t).
-        adv, target = gae(traj.reward, traj.value, traj.done, traj.truncation, traj.value, last_value,
+        # NavEnv keeps no terminal observation: a truncated step bootstraps from its own V(s_t)
+        # ("bootstrap"), or counts as terminal ("terminal", habitat-baselines).
+        truncation = traj.truncation if p.truncation == "bootstrap" else jnp.zeros_like(traj.truncation)
+        adv, target = gae(traj.reward, traj.value, traj.done, truncation, traj.value, last_value,
                           p.gamma, p.gae_lambda)
         if p.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)

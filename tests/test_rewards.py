@@ -45,18 +45,32 @@ def test_rotation_angle_matches_matrix_reference():
     assert float(rewards.rotation_angle(0.0, 0.0, 1e-4, 0.0)) == pytest.approx(1e-4, rel=1e-3)
 
 
-def test_zson_and_psl_differ_exactly_when_pitch_differs():
-    # Same pitch (even non-zero): the rotation angle is the wrapped yaw difference for both.
-    for pitch in (0.0, 30 * DEG, -30 * DEG):
-        z = rewards.angle_to_goal("zson", 0.2, pitch, 0.2 + 100 * DEG, pitch)
-        p = rewards.angle_to_goal("psl", 0.2, pitch, 0.2 + 100 * DEG, pitch)
-        assert float(z) == pytest.approx(100 * DEG, abs=1e-5)
-        assert float(p) == pytest.approx(100 * DEG, abs=1e-5)
+def test_zson_and_psl_differ_exactly_when_goal_pitch_differs():
+    # Goal view at pitch 0: both are the wrapped yaw difference.
+    z = rewards.angle_to_goal("zson", 0.2, 0.2 + 100 * DEG, 0.0)
+    p = rewards.angle_to_goal("psl", 0.2, 0.2 + 100 * DEG, 0.0)
+    assert float(z) == pytest.approx(100 * DEG, abs=1e-5)
+    assert float(p) == pytest.approx(100 * DEG, abs=1e-5)
     # Wrap-around: 350 deg apart is 10 deg.
-    assert float(rewards.angle_to_goal("psl", 0.0, 0.0, 350 * DEG, 0.0)) == pytest.approx(10 * DEG, abs=1e-5)
-    # Different pitch, same yaw: ZSON sees the tilt, PSL does not.
-    assert float(rewards.angle_to_goal("zson", 1.0, 30 * DEG, 1.0, 0.0)) == pytest.approx(30 * DEG, abs=1e-5)
-    assert float(rewards.angle_to_goal("psl", 1.0, 30 * DEG, 1.0, 0.0)) == pytest.approx(0.0, abs=1e-6)
+    assert float(rewards.angle_to_goal("psl", 0.0, 350 * DEG, 0.0)) == pytest.approx(10 * DEG, abs=1e-5)
+    # Goal view pitched 30 deg, same yaw: ZSON (body vs full goal orientation) sees the tilt, PSL does not.
+    assert float(rewards.angle_to_goal("zson", 1.0, 1.0, 30 * DEG)) == pytest.approx(30 * DEG, abs=1e-5)
+    assert float(rewards.angle_to_goal("psl", 1.0, 1.0, 30 * DEG)) == pytest.approx(0.0, abs=1e-6)
+    # The full form against the matrix reference: body (yaw a, pitch 0) vs goal (yaw b, pitch q).
+    rng = np.random.default_rng(1)
+    for a, b, q in zip(*rng.uniform(-3, 3, (2, 20)), rng.uniform(-1, 1, 20)):
+        want = math.acos(np.clip((np.trace(_rot(a, 0.0).T @ _rot(b, q)) - 1) / 2, -1, 1))
+        assert float(rewards.angle_to_goal("zson", a, b, q)) == pytest.approx(want, abs=2e-5)
+
+
+def test_camera_tilt_is_never_penalised():
+    """Habitat's AngleToGoal reads the body rotation: LOOK_UP/LOOK_DOWN leave theta unchanged, so
+    the angle term of a pure tilt is 0 for both reward types."""
+    import envs.nav_env as nav_env
+    import inspect
+    assert "pitch" not in inspect.signature(nav_env.NavEnv._angle).parameters
+    for kind in rewards.REWARD_TYPES:
+        assert float(rewards.angle_to_goal(kind, 0.4, 0.9, 0.0)) == pytest.approx(0.5, abs=1e-5)
 
 
 def _reward(**kw):
@@ -73,15 +87,25 @@ def test_far_move_terms():
 
 
 def test_angle_term_inside_disc_and_on_entry():
-    # Inside the 1 m disc, turning from 90 to 60 deg pays pi/6.
-    _, t = _reward(stop=False, distance=0.8, prev_distance=0.8, angle=60 * DEG, prev_angle=90 * DEG)
-    assert t["angle"] == pytest.approx(30 * DEG, abs=1e-6)
-    # Entering the disc facing 60 deg pays pi - 60 deg (ZSON's ATG fix); leaving costs as much.
-    _, t = _reward(stop=False, distance=0.9, prev_distance=1.15, angle=60 * DEG, prev_angle=60 * DEG)
-    assert t["angle"] == pytest.approx(math.pi - 60 * DEG, abs=1e-6)
-    assert t["distance"] == pytest.approx(0.25)
-    _, t = _reward(stop=False, distance=1.15, prev_distance=0.9, angle=60 * DEG, prev_angle=60 * DEG)
-    assert t["angle"] == pytest.approx(-(math.pi - 60 * DEG), abs=1e-6)
+    atg = TaskConfig(angle_reward="atg_fix")
+    for task in (TASK, atg):
+        # Inside the 1 m disc, turning from 90 to 60 deg pays pi/6 in both forms.
+        t = rewards.imagenav_reward(task, False, 0.8, 0.8, 60 * DEG, 90 * DEG)[1]
+        assert float(t["angle"]) == pytest.approx(30 * DEG, abs=1e-6)
+    # Gated form (the default, REFERENCE.md): 1[d_t <= 1] (theta_{t-1} - theta_t).
+    assert TASK.angle_reward == "gated"
+    t = rewards.imagenav_reward(TASK, False, 0.9, 1.15, 60 * DEG, 90 * DEG)[1]   # entering, turning 30
+    assert float(t["angle"]) == pytest.approx(30 * DEG, abs=1e-6)
+    assert float(t["distance"]) == pytest.approx(0.25)
+    t = rewards.imagenav_reward(TASK, False, 1.15, 0.9, 60 * DEG, 90 * DEG)[1]   # leaving: outside, nothing
+    assert float(t["angle"]) == 0.0
+    # ATG fix: entering the disc facing 60 deg pays pi - 60 deg; leaving costs as much.
+    t = rewards.imagenav_reward(atg, False, 0.9, 1.15, 60 * DEG, 60 * DEG)[1]
+    assert float(t["angle"]) == pytest.approx(math.pi - 60 * DEG, abs=1e-6)
+    t = rewards.imagenav_reward(atg, False, 1.15, 0.9, 60 * DEG, 60 * DEG)[1]
+    assert float(t["angle"]) == pytest.approx(-(math.pi - 60 * DEG), abs=1e-6)
+    with pytest.raises(ValueError, match="task.angle_reward"):
+        TaskConfig(angle_reward="fixed")
 
 
 def test_success_and_angle_success():
@@ -104,7 +128,7 @@ def test_zson_vs_psl_reward_when_goal_view_looks_down():
     # Goal view pitched 30 deg down, agent level and facing the goal yaw, STOP at 0.5 m:
     # ZSON sees 30 deg (> 25): no angle success; PSL: angle success.
     def r(kind):
-        a = rewards.angle_to_goal(kind, 0.3, 0.0, 0.3, -30 * DEG)
+        a = rewards.angle_to_goal(kind, 0.3, 0.3, -30 * DEG)
         return _reward(stop=True, distance=0.5, prev_distance=0.5, angle=a, prev_angle=a)[1]
     assert r("zson")["angle_success"] == 0.0
     assert r("psl")["angle_success"] == 5.0
@@ -118,4 +142,4 @@ def test_vmappable_and_bad_type():
     assert total.shape == (n,) and all(v.shape == (n,) for v in terms.values())
     np.testing.assert_allclose(terms["success"], np.where(d < 1.0, 5.0, 0.0))
     with pytest.raises(ValueError, match="reward_type"):
-        rewards.angle_to_goal("exact", 0.0, 0.0, 0.0, 0.0)
+        rewards.angle_to_goal("exact", 0.0, 0.0, 0.0)

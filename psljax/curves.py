@@ -1,0 +1,96 @@
+"""Learning curves of several runs side by side: success, SPL and episode length against env steps.
+
+  python -m psljax.curves runs/a runs/b --labels base spatial --out docs/learning/encoder.png
+
+Reads each run's metrics.csv (one row per PPO update; episode/* columns are means over the
+episodes that ended in that update). Runs that share a label (seeds) are drawn as their mean with
+a band from the lowest to the highest seed; each curve is a moving average over `--window` env
+steps. Prints a table of the last window's means per label.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+from collections import defaultdict
+
+import numpy as np
+
+PANELS = (("episode/success", "training success", 100.0), ("episode/spl", "training SPL", 100.0),
+          ("episode/num_steps", "episode length (steps)", 1.0))
+
+
+def read_metrics(run_dir: str) -> dict:
+    """metrics.csv of a run -> {column: float array}; FileNotFoundError naming the run."""
+    path = os.path.join(run_dir, "metrics.csv")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{run_dir}: no metrics.csv (not a train.py run folder?)")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) if r[k] not in ("", None) else np.nan for r in rows]) for k in rows[0]}
+
+
+def smooth(steps: np.ndarray, values: np.ndarray, window: float, grid: np.ndarray) -> np.ndarray:
+    """Mean of the finite `values` whose step lies in (g - window, g] for each grid point g."""
+    out = np.full(grid.shape, np.nan)
+    for i, g in enumerate(grid):
+        sel = (steps > g - window) & (steps <= g) & np.isfinite(values)
+        if sel.any():
+            out[i] = values[sel].mean()
+    return out
+
+
+def plot(runs: dict[str, list[dict]], out: str, window: float, title: str = "") -> dict:
+    """One PNG with a panel per PANELS entry; returns {label: {column: last-window mean over seeds}}."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    end = max(m["env_steps"].max() for ms in runs.values() for m in ms)
+    grid = np.linspace(window, end, 60)
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(5 * len(PANELS), 3.6), dpi=100)
+    summary = {}
+    for label, ms in runs.items():
+        summary[label] = {}
+        for ax, (col, name, scale) in zip(axes, PANELS):
+            curves = np.stack([smooth(m["env_steps"], m[col], window, grid) for m in ms]) * scale
+            line, = ax.plot(grid, np.nanmean(curves, 0), label=f"{label} ({len(ms)} seed{'s' * (len(ms) > 1)})")
+            if len(ms) > 1:
+                ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=line.get_color(), alpha=0.2)
+            ax.set_title(name)
+            ax.set_xlabel("env steps")
+            summary[label][col] = float(np.nanmean(curves[:, -1]))
+    axes[0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return summary
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", help="run folders (each with metrics.csv)")
+    p.add_argument("--labels", nargs="+", help="one label per run (default: folder names); equal labels are seeds")
+    p.add_argument("--out", required=True, help="PNG path")
+    p.add_argument("--window", type=float, default=20_000, help="moving-average window in env steps")
+    p.add_argument("--title", default="")
+    args = p.parse_args(argv)
+    labels = args.labels or [os.path.basename(os.path.normpath(r)) for r in args.runs]
+    if len(labels) != len(args.runs):
+        p.error(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
+    runs = defaultdict(list)
+    for label, run in zip(labels, args.runs):
+        runs[label].append(read_metrics(run))
+    summary = plot(dict(runs), args.out, args.window, args.title)
+    print(f"{'label':28s} {'success %':>10s} {'SPL %':>8s} {'ep. length':>10s}   (last {args.window:.0f} steps)")
+    for label, s in summary.items():
+        print(f"{label:28s} {s['episode/success']:>10.1f} {s['episode/spl']:>8.1f} {s['episode/num_steps']:>10.1f}")
+    print(f"wrote {args.out}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
