@@ -75,12 +75,32 @@ def main(argv=None) -> dict:
     env_state = jax.block_until_ready(env_rollout(env_state, jax.random.key(2))[0])
     env_s = _best(lambda: jax.block_until_ready(env_rollout(env_state, jax.random.key(3))), args.repeats)
 
+    # The learner split into its parts, each timed alone on this run's sizes: one rollout with GAE
+    # (rendering, physics, CLIP, the agent's forward pass), the CLIP tower on as many frames, and
+    # the rest of an update (PPO epochs: the encoder's forward and backward passes, Adam).
+    params, actors = state["runner"].learner.params, state["runner"].actors
+    collect = jax.jit(lambda a, k: trainer.collect(params, frozen, a, k)[1].reward)
+    jax.block_until_ready(collect(actors, jax.random.key(4)))
+    collect_s = _best(lambda: jax.block_until_ready(collect(actors, jax.random.key(5))), args.repeats)
+    clip_s = 0.0
+    if frozen is not None:
+        frames_rgb = jax.numpy.zeros((n,) + tuple(env_state.obs["rgb"].shape[1:]), jax.numpy.float32)
+        clip_scan = jax.jit(lambda f: jax.lax.scan(lambda c, _: (c, ex.clip_fn(frozen, f + c)), 0.0, None,
+                                                   length=t_len)[1])
+        jax.block_until_ready(clip_scan(frames_rgb))
+        clip_s = _best(lambda: jax.block_until_ready(clip_scan(frames_rgb)), args.repeats)
+    per_update = train_s / config.ppo.updates_per_chunk
     frames = trainer.steps_per_update * config.ppo.updates_per_chunk
+    parts = {"env_step_s": env_s, "clip_s": clip_s, "agent_forward_s": max(collect_s - env_s - clip_s, 0.0),
+             "ppo_epochs_s": max(per_update - collect_s, 0.0)}
+    print("one update, seconds: " + ", ".join(f"{k[:-2]} {v:.4f} ({100 * v / per_update:.0f} %)" for k, v in parts.items())
+          + f"; slowest: {max(parts, key=parts.get)[:-2]}")
     out = {"config": args.config, "name": config.name, "device": str(jax.devices()[0].device_kind),
            "num_devices": jax.device_count(), "num_envs": n, "image_size": config.env.image_size,
            "agent": config.agent.kind, "encoder": config.agent.encoder, "clip": config.clip.name,
            "compile_s": round(compile_s, 1), "train_frames_per_s": round(frames / train_s, 1),
-           "env_frames_per_s": round(n * t_len / env_s, 1)}
+           "env_frames_per_s": round(n * t_len / env_s, 1), "update_s": per_update,
+           **{k: round(v, 5) for k, v in parts.items()}}
     print(json.dumps(out))
     if args.json:
         with open(args.json, "w") as f:

@@ -342,6 +342,7 @@ def _main(argv=None) -> None:
     p.add_argument("--batch-sizes", type=str, default="1,16,64,256")
     p.add_argument("--chunk-size", type=int, default=8192, help="bank rows per streamed chunk; 0: one chunk")
     p.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    p.add_argument("--json", default=None, help="also write the rows and the bandwidth peers here")
     args = p.parse_args(argv)
     if not args.bench:
         p.error("nothing to do: pass --bench")
@@ -358,6 +359,12 @@ def _main(argv=None) -> None:
           f"{peer['read_gb_per_s']:.1f} GB/s (read); best retrieval = "
           f"{100 * max(r['bank_gb_per_s'] for r in rows) / peer['read_gb_per_s']:.0f} % of the read figure, "
           f"{100 * max(r['bank_gb_per_s'] for r in rows) / peer['copy_gb_per_s']:.0f} % of the copy figure")
+    if args.json:
+        import json
+
+        with open(args.json, "w") as f:
+            json.dump({"device": dev.device_kind, "num_bank": args.num_bank, "dim": args.dim, "dtype": args.dtype,
+                       "rows": rows, **peer}, f, indent=1)
 
 
 if __name__ == "__main__":
