@@ -34,6 +34,6 @@ pack() {  # the results so far, replaced atomically (a cut-off call still return
 export -f one pack; export WORK CONFIG PY T_RUN EVAL OUT
 grep -v '^\s*#' "$spec" | grep -v '^\s*$' | while read -r label overrides; do
   for s in $seeds; do echo "$label $s $overrides"; done
-done | xargs -P "$par" -L1 bash -c 'one "$@"; pack' _
+done | xargs -d '\n' -n1 -P "$par" bash -c 'one $1; pack' _
 pack
 echo "packed $(tar tzf "$OUT/grid.tgz" | wc -l) files into $OUT/grid.tgz"
