@@ -19,6 +19,8 @@ import sys
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from envs.cli import cli  # noqa: E402
+
 
 def parse_args(argv):
     from psljax.evaluate import GOAL_MODES, TASKS
@@ -44,6 +46,7 @@ def parse_args(argv):
     return args
 
 
+@cli
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from psljax import evaluate

@@ -16,6 +16,7 @@ import ast
 import datetime
 import difflib
 import importlib.util
+import inspect
 import json
 import math
 import os
@@ -26,12 +27,15 @@ import time
 
 from ml_collections import ConfigDict
 
+from envs.cli import cli
+
 DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "default.py")
 
 
 # ----------------------------------------------------------------------------- config
 def load_config_file(spec: str) -> ConfigDict:
-    """'path.py' or 'path.py:arg' -> get_config() or get_config(arg) of that file."""
+    """'path.py' or 'path.py:variant' -> get_config() or get_config(variant) of that file;
+    ValueError naming the file when it has no get_config or does not take (or needs) a variant."""
     path, _, arg = spec.partition(":")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"--config={spec}: no such file {path!r}")
@@ -40,8 +44,24 @@ def load_config_file(spec: str) -> ConfigDict:
         sys.path.insert(0, root)
     mod_spec = importlib.util.spec_from_file_location(f"_config_{os.path.basename(path)[:-3]}", path)
     module = importlib.util.module_from_spec(mod_spec)
-    mod_spec.loader.exec_module(module)
-    return module.get_config(arg) if arg else module.get_config()
+    try:
+        mod_spec.loader.exec_module(module)
+    except SyntaxError as err:
+        raise ValueError(f"--config={spec}: {path} line {err.lineno}: {err.msg}") from None
+    get_config = getattr(module, "get_config", None)
+    if not callable(get_config):
+        raise ValueError(f"--config={spec}: {path} defines no get_config() (a recipe returns its ConfigDict from it)")
+    params = inspect.signature(get_config).parameters.values()
+    if arg and not params:
+        raise ValueError(f"--config={spec}: {path} has no variants (its get_config takes no argument); "
+                         f"drop ':{arg}'")
+    if not arg and any(p.default is p.empty for p in params):
+        raise ValueError(f"--config={spec}: get_config of {path} needs a variant: --config={path}:<variant>")
+    config = get_config(arg) if arg else get_config()
+    if not isinstance(config, ConfigDict):
+        raise ValueError(f"--config={spec}: get_config() of {path} returned a {type(config).__name__}, "
+                         f"not an ml_collections ConfigDict")
+    return config
 
 
 def flat_keys(config: ConfigDict, prefix: str = "") -> list[str]:
@@ -98,29 +118,37 @@ def apply_overrides(config: ConfigDict, overrides: list[str]) -> ConfigDict:
 
 def parse_args(argv: list[str]):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=DEFAULT_CONFIG, help="recipe file, optionally 'file.py:variant'")
-    p.add_argument("--workdir", default="runs", help="parent folder of run directories")
-    p.add_argument("--name", default="", help="run name (default: the config's name)")
+    p.add_argument("--config", default=None, help="recipe file, optionally 'file.py:variant' (default: configs/default.py)")
+    p.add_argument("--workdir", default=None, help="parent folder of run directories (default: runs)")
+    p.add_argument("--name", default=None, help="run name (default: the config's name)")
     p.add_argument("--resume", default="", metavar="RUN_DIR", help="continue this run from its latest checkpoint")
     p.add_argument("--cache-dir", default=".cache", help="where goal-view stores built on the fly are kept")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still printed)")
     overrides = [a for a in argv if a.startswith("--config.")]
     args = p.parse_args([a for a in argv if not a.startswith("--config.")])
+    if args.resume:
+        given = [f"--{k}" for k in ("config", "name", "workdir") if getattr(args, k) is not None]
+        if given:
+            raise ValueError(f"--resume continues {args.resume} with its own config.json, name and folder: "
+                             f"drop {', '.join(given)} (change values with --config.<key>=<value>)")
     return args, overrides
 
 
 def resolve_config(args, overrides) -> tuple[ConfigDict, str]:
-    """(config, run_dir). A resumed run starts from its own config.json."""
+    """(config, run_dir). A resumed run starts from its own config.json. The config is validated
+    (`psljax.config_check`)."""
+    from psljax import config_check
     if args.resume:
-        path = os.path.join(args.resume, "config.json")
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"--resume {args.resume}: no config.json in it")
-        with open(path) as f:
-            config = ConfigDict(json.load(f))
-        return apply_overrides(config, overrides), args.resume
-    config = apply_overrides(load_config_file(args.config), overrides)
+        config = apply_overrides(config_check.load_run_config(args.resume), overrides)
+        config_check.validate(config)
+        return config, args.resume
+    config = apply_overrides(load_config_file(args.config or DEFAULT_CONFIG), overrides)
+    config_check.validate(config)
+    name = config.name if args.name is None else args.name
+    if not config_check.NAME.ok(name):
+        raise ValueError(f"--name {name!r}: must be {config_check.NAME.want}")
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return config, os.path.join(args.workdir, f"{args.name or config.name}-{stamp}")
+    return config, os.path.join(args.workdir or "runs", f"{name}-{stamp}")
 
 
 # ----------------------------------------------------------------------------- training loop
@@ -129,51 +157,60 @@ def _row(metrics: dict, i: int) -> dict:
 
 
 def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str = ".cache",
-          progress: bool = True):
+          progress: bool = True, unique: bool = False):
     """Train `config` into `run_dir` (checks, builds, compiles, loops). Returns (the final training
-    state `ppo.Runner`, the last update's metrics). Raises FloatingPointError on a non-finite loss."""
+    state `ppo.Runner`, the last update's metrics). Raises FloatingPointError on a non-finite loss.
+
+    Every input is checked before anything is built, and nothing is written until the program has
+    compiled: then a new run claims `run_dir` (`run_log.claim_run_dir`; one that already holds a
+    run is an error, or with `unique` the next free `run_dir-2`, ...), a resumed one replaces its
+    config.json."""
     import jax
     if config.distributed:  # before anything touches a device (the imports below may)
         jax.distributed.initialize()
     from tqdm import tqdm
 
-    from psljax import checkpoint, experiment, networks, ppo, support_bank
+    from envs.files import write_text
+    from psljax import checkpoint, config_check, experiment, ppo, run_log, support_bank
     from psljax.run_log import RunLog
 
-    networks.agent_config(config.agent)  # architecture errors before any house is built
+    config_check.validate(config)
     ppo.check_config(config, jax.device_count())
     config_json = config.to_json(indent=1)
-    mngr = checkpoint.manager(run_dir, int(config.log.keep_checkpoints))
     if resume:
         step = checkpoint.check_compatible(run_dir, json.loads(config_json))
+    elif not unique:
+        run_log.check_unclaimed(run_dir)
 
     t0 = time.time()
     ex = experiment.build(config, cache_dir)
     trainer = ppo.make_train(config, ex.env, ex.clip_fn)
     frozen = jax.device_put(experiment.frozen_params(ex, config), trainer.shardings.learner)
     key = jax.random.key(int(config.seed))
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        f.write(config_json)
+    t_setup, t0 = time.time() - t0, time.time()
+    if resume:
+        abstract = jax.eval_shape(trainer.init, key, frozen)
+        abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract,
+                                _leaf_shardings(abstract, trainer.shardings))
+        runner = checkpoint.restore(checkpoint.manager(run_dir, 1), step, abstract)
+    else:
+        runner = trainer.init(key, frozen)
+    compiled = trainer.update_chunk.lower(runner, frozen).compile()
+    jax.block_until_ready(runner)
+    if resume:
+        write_text(os.path.join(run_dir, "config.json"), config_json)
+    else:
+        run_dir = run_log.claim_run_dir(run_dir, config_json, unique=unique)
+    mngr = checkpoint.manager(run_dir, int(config.log.keep_checkpoints))
     if config.support_bank.enabled and not resume:
         bank = support_bank.support_bank_from_store(ex.store, threshold=float(config.support_bank.threshold),
                                                     capacity=int(config.support_bank.capacity))
         support_bank.save_support_bank(bank, os.path.join(run_dir, support_bank.SUPPORT_BANK_FILE))
         print(f"support bank: {int(bank.count)} of {ex.store.embeddings[..., 0].size} goal views")
     print(f"run {run_dir}: {jax.device_count()} device(s) {jax.devices()[0].platform}, "
-          f"{config.ppo.num_envs} envs, {trainer.steps_per_update} steps/update, set-up {time.time() - t0:.1f}s")
-
-    t0 = time.time()
+          f"{config.ppo.num_envs} envs, {trainer.steps_per_update} steps/update, set-up {t_setup:.1f}s")
     if resume:
-        abstract = jax.eval_shape(trainer.init, key, frozen)
-        abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract,
-                                _leaf_shardings(abstract, trainer.shardings))
-        runner = checkpoint.restore(mngr, step, abstract)
         print(f"resumed from update {step}")
-    else:
-        runner = trainer.init(key, frozen)
-    compiled = trainer.update_chunk.lower(runner, frozen).compile()
-    jax.block_until_ready(runner)
     print(f"compile {time.time() - t0:.1f}s")
 
     def save(r):
@@ -259,10 +296,12 @@ def _leaf_shardings(abstract, prefix):
                           jax.tree.map(lambda _: prefix.actors, abstract.actors))
 
 
+@cli
 def main(argv=None):
     args, overrides = parse_args(sys.argv[1:] if argv is None else argv)
     config, run_dir = resolve_config(args, overrides)
-    return train(config, run_dir, resume=bool(args.resume), cache_dir=args.cache_dir, progress=not args.no_progress)
+    return train(config, run_dir, resume=bool(args.resume), cache_dir=args.cache_dir, progress=not args.no_progress,
+                 unique=not args.resume)
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ import gzip
 import json
 import math
 import os
+import zlib
 from typing import Any, NamedTuple
 
 import flax.struct
@@ -53,7 +54,9 @@ import scipy.sparse.csgraph
 import tqdm
 
 from envs import geodesic, render
+from envs.cli import cli
 from envs.config import GOAL_VIEW_HFOV_DEG, GRID_CELL, AgentConfig, TaskConfig
+from envs.files import replacing
 from envs.geodesic import Grid
 from envs.scene import GOAL_CATEGORIES, Scene, SceneObject, generate_house, house_seeds, stack_scenes
 
@@ -592,9 +595,9 @@ def generate_dataset(task_name: str, scenes: list[Scene], num_episodes: int, see
 
 
 def write_dataset(path: str, dataset: dict) -> None:
-    """Write a dataset dict as gzip-compressed JSON (creating parent folders)."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with gzip.open(path, "wt", encoding="utf-8") as f:
+    """Write a dataset dict as gzip-compressed JSON (creating parent folders), replacing `path`
+    whole (`envs.files.replacing`)."""
+    with replacing(path, "wb") as raw, gzip.open(raw, "wt", encoding="utf-8") as f:
         json.dump(dataset, f, allow_nan=False)
 
 
@@ -689,7 +692,12 @@ def load_episodes(path: str) -> list[dict]:
     try:
         with gzip.open(path, "rt", encoding="utf-8") as f:
             data = json.load(f)
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such episode dataset (write one with `python -m envs.episodes`)") from None
+    except EOFError:
+        raise ValueError(f"{path}: the file is truncated (cut short while written or copied); write it again "
+                         f"with `python -m envs.episodes`") from None
+    except (OSError, zlib.error, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not a gzip-compressed JSON dataset: {e}") from None
     if not isinstance(data, dict) or not isinstance(data.get("episodes"), list):
         raise ValueError(f"{path}: top level must be an object with an 'episodes' list")
@@ -837,6 +845,7 @@ def eval_distance(ev: EvalEpisodes, episode_idx, xy):
     return geodesic.lookup(ev.goal_field[ev.field_idx[episode_idx]], ev.origin[ev.house[episode_idx]], ev.cell, xy)
 
 
+@cli
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description="Write an evaluation episode dataset (habitat-style json.gz).")
     parser.add_argument("--task", choices=TASKS, required=True)

@@ -500,9 +500,18 @@ def _check_camera(height, width, hfov_deg, max_depth, method, tile, k, chunk, bu
 
 
 def _check_pose(position, yaw, pitch, batch: tuple[int, ...]) -> None:
+    """Shapes always; values when concrete (not traced): finite, pitch in [-pi/2, pi/2]."""
     for name, v, want in (("position", position, batch + (3,)), ("yaw", yaw, batch), ("pitch", pitch, batch)):
         if np.shape(v) != want:
             raise ValueError(f"render: {name} has shape {np.shape(v)}, expected {want}")
+    for name, v, ok, want in (("position", position, np.isfinite, "finite"), ("yaw", yaw, np.isfinite, "finite"),
+                              ("pitch", pitch, lambda x: np.abs(x) <= np.pi / 2, "in [-pi/2, pi/2] rad")):
+        if isinstance(v, jax.core.Tracer):
+            continue
+        x = np.asarray(v, np.float64).reshape(-1, 3 if name == "position" else 1)
+        bad = np.flatnonzero(~np.all(ok(x), axis=-1))
+        if len(bad):
+            raise ValueError(f"render: camera {bad[0]}'s {name} = {x[bad[0]].tolist()}: must be {want}")
 
 
 def _cast_batch(packed, position, yaw, pitch, *, height, width, hfov_deg, max_depth, method, tile, k, chunk,

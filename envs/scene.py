@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import json
+import math
 from typing import Any, NamedTuple
 
 import flax.struct
@@ -169,7 +170,7 @@ def _choices(klass: type, name: str) -> tuple | None:
 
 
 def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _field(klass: type, name: str, v: Any, where: str) -> Any:
@@ -181,7 +182,7 @@ def _field(klass: type, name: str, v: Any, where: str) -> Any:
             raise ValueError(f"{bad} must be an integer")
     elif kind == "num":
         if not _is_num(v):
-            raise ValueError(f"{bad} must be a number")
+            raise ValueError(f"{bad} must be a finite number")
     elif kind == "str":
         if not isinstance(v, str):
             raise ValueError(f"{bad} must be a string")
@@ -197,7 +198,7 @@ def _field(klass: type, name: str, v: Any, where: str) -> Any:
         m = [v] if rows == 1 else v
         if (not isinstance(m, list) or len(m) != rows
                 or not all(isinstance(r, list) and len(r) == cols and all(map(_is_num, r)) for r in m)):
-            want = f"{cols} numbers" if rows == 1 else f"{rows} lists of {cols} numbers"
+            want = f"{cols} finite numbers" if rows == 1 else f"{rows} lists of {cols} finite numbers"
             raise ValueError(f"{bad} must be {want}")
         return tuple(tuple(r) for r in v) if rows > 1 else tuple(v)
     return v
@@ -291,6 +292,24 @@ class PackedScene:
 MAX_ROOMS = 8
 
 
+def _check_values(scene: Scene, pos, yaw, size, color, room_rect) -> None:
+    """ValueError naming the primitive (or room) of `scene` whose packed value makes no physical sense."""
+    finite = np.isfinite
+    for name, values, ok, want in (
+            ("pos", pos, finite, "finite"), ("yaw", yaw[:, None], finite, "finite"),
+            ("size", size, lambda x: finite(x) & (x >= 0), "finite and >= 0 (m)"),
+            ("color", color, lambda x: (x >= 0) & (x <= 1), "in [0, 1] (sRGB)")):
+        bad = np.flatnonzero(~np.all(ok(values), axis=-1))
+        if len(bad):
+            raise ValueError(f"scene {scene.seed}: primitive {bad[0]}'s {name} = {values[bad[0]].tolist()}: "
+                             f"must be {want}")
+    bad = np.flatnonzero(~np.all(finite(room_rect[:len(scene.rooms)]), axis=-1))
+    if len(bad):
+        raise ValueError(f"scene {scene.seed}: room {bad[0]}'s rect = {room_rect[bad[0]].tolist()}: must be finite")
+    if not (math.isfinite(scene.ceiling_height) and scene.ceiling_height > 0):
+        raise ValueError(f"scene {scene.seed}: ceiling_height = {scene.ceiling_height!r}: must be finite and > 0 (m)")
+
+
 def pack_scene(scene: Scene, max_primitives: int | None = None, max_rooms: int = MAX_ROOMS) -> PackedScene:
     """Pack `scene` into numpy arrays padded to `max_primitives` (default: exactly its count)."""
     prims = scene.primitives
@@ -318,6 +337,7 @@ def pack_scene(scene: Scene, max_primitives: int | None = None, max_rooms: int =
     for i, r in enumerate(scene.rooms):
         room_rect[i], floor_color[i] = r.rect, r.floor_color
         floor_material[i] = MATERIALS.index(r.floor_material)
+    _check_values(scene, pos, yaw, size, color, room_rect)
     return PackedScene(
         kind=kind, pos=pos, yaw=yaw, size=size, color=color, material=material, object_id=object_id,
         room_rect=room_rect, floor_color=floor_color, floor_material=floor_material,

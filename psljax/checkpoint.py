@@ -44,11 +44,34 @@ def _shapes(tree) -> dict:
     return {jax.tree_util.keystr(p): list(x.shape) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
+class DamagedCheckpoint(ValueError):
+    """A checkpoint that cannot be read back; the message names the step and how to go on."""
+
+
+class _Manager(ocp.CheckpointManager):
+    """A CheckpointManager whose restore reports a damaged checkpoint in one line (DamagedCheckpoint)
+    instead of orbax's and tensorstore's pages."""
+
+    def restore(self, step, *args, **kwargs):
+        try:
+            return super().restore(step, *args, **kwargs)
+        except Exception as err:  # orbax raises ValueError, KeyError, OSError, RuntimeError, ... for damage
+            folder = os.path.join(str(self.directory), str(step))
+            earlier = [s for s in self.all_steps() if s < step]
+            how = (f"evaluate an earlier one with --checkpoint {earlier[-1]}, or resume from it by moving "
+                   f"{folder} out of the way" if earlier else "no earlier checkpoint is left to fall back on")
+            first = " ".join(str(err).split())[:200]
+            raise DamagedCheckpoint(f"checkpoint {step} ({folder}) is damaged ({type(err).__name__}: {first}); "
+                                    f"{how}") from None
+
+
 def manager(run_dir: str, keep: int) -> ocp.CheckpointManager:
-    """A synchronous CheckpointManager over `<run_dir>/checkpoints`, keeping the last `keep`."""
-    return ocp.CheckpointManager(
+    """A synchronous CheckpointManager over `<run_dir>/checkpoints`, keeping the last `keep`; it
+    creates the folder only when it first saves. Restoring a damaged checkpoint raises
+    DamagedCheckpoint."""
+    return _Manager(
         os.path.abspath(os.path.join(run_dir, "checkpoints")),
-        options=ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=True),
+        options=ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=False),
         item_names=("state", "meta", "extra"))
 
 

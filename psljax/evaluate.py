@@ -39,6 +39,7 @@ from envs import metrics, mjcf, physics, render
 from envs.config import OBJECT_SUCCESS_DISTANCE, AgentConfig, CameraConfig, TaskConfig
 from envs.physics import MOVE_FORWARD, NUM_ACTIONS, STOP
 from envs.scene import Scene, stack_scenes
+from psljax.config_check import load_run_config as run_config
 
 # task -> (episode dataset kind, goal kind)
 TASKS = {"imagenav": ("imagenav", "image"), "objectnav": ("objectnav", "text"),
@@ -53,15 +54,29 @@ PERCENT = ("success", "spl", "soft_spl")  # reported in percent, as in the paper
 
 
 def check_task(task: str, goal_mode: str | None = None) -> str:
-    """The goal mode used for `task` ('image' for image goals); ValueError naming a bad value."""
+    """The goal mode used for `task` ('image' for image goals); ValueError naming a bad value, or a
+    goal mode given for an image-goal task."""
     if task not in TASKS:
         raise ValueError(f"task = {task!r}: expected one of {tuple(TASKS)}")
     if TASKS[task][1] == "image":
+        if goal_mode not in (None, "image"):
+            text_tasks = tuple(t for t, (_, goal) in TASKS.items() if goal == "text")
+            raise ValueError(f"--goal-mode {goal_mode}: task {task} has an image goal; goal modes are for the "
+                             f"text-goal tasks {text_tasks}")
         return "image"
     goal_mode = goal_mode or "sei"
     if goal_mode not in GOAL_MODES:
         raise ValueError(f"goal mode = {goal_mode!r}: expected one of {GOAL_MODES} for the text task {task}")
     return goal_mode
+
+
+def check_options(*, seeds: int = 1, num_envs: int | None = None, max_steps: int | None = None,
+                  videos: int = 0) -> None:
+    """ValueError naming the eval.py flag whose value is out of range (before any file is touched)."""
+    for flag, value, lo in (("--seeds", seeds, 1), ("--num-envs", num_envs, 1), ("--max-steps", max_steps, 1),
+                            ("--videos", videos, 0)):
+        if value is not None and not (isinstance(value, int) and value >= lo):
+            raise ValueError(f"{flag} {value}: must be an integer >= {lo}")
 
 
 def success_distance(task: str) -> float:
@@ -470,19 +485,6 @@ def _load_vlm(name: str, pretrained, seed: int, dtype: str):
     return load_clip(name, pretrained, seed=seed, dtype=jnp.dtype(dtype))
 
 
-def run_config(run_dir: str):
-    """The ConfigDict of `run_dir/config.json`; FileNotFoundError naming the folder if missing."""
-    import json
-
-    from ml_collections import ConfigDict
-    path = f"{run_dir}/config.json"
-    try:
-        with open(path) as f:
-            return ConfigDict(json.load(f))
-    except FileNotFoundError:
-        raise FileNotFoundError(f"--run {run_dir}: no config.json (not a run directory made by train.py)") from None
-
-
 def checkpoint_steps(run_dir: str) -> list[int]:
     """Saved checkpoint steps (updates) of a run, ascending; FileNotFoundError if the run has no
     config.json or no checkpoint (nothing is created on disk)."""
@@ -706,7 +708,8 @@ def prepare(run: RunAgent, task: str, *, episodes_path: str | None = None, goal_
     if "goal_rgb" in run.agent_cfg.inputs:
         rgb = goal_images(scenes, ev, int(run.config.env.image_size))
         goal_rgb = np.round(rgb * 255).astype(np.uint8)
-    settings = EvalSettings(max_steps=int(max_steps or run.config.env.max_steps), success_distance=success_distance(task),
+    max_steps = run.config.env.max_steps if max_steps is None else max_steps
+    settings = EvalSettings(max_steps=int(max_steps), success_distance=success_distance(task),
                             camera=experiment.camera_config(run.config))
     data = build_dataset(scenes, ev, goal, goal_rgb)
     check_dataset(run.agent_cfg.inputs, data, settings)
@@ -735,20 +738,22 @@ def _episode_rows(method: str, seed: int, prep: Prepared, idx, res: dict) -> lis
 def run_methods(prep: Prepared, methods: dict, *, seeds: int = 1, num_envs: int | None = None,
                 jsonl_path: str | None = None, progress: bool = True) -> tuple[dict, dict]:
     """Evaluate methods {name: (Policy, params)} over `seeds` seeds (0 .. seeds-1) on prepared
-    episodes. Per-episode rows are appended to `jsonl_path` after every batch (a crash keeps them).
+    episodes. Per-episode rows are appended to `<jsonl_path>.partial` after every batch (a crash
+    keeps them there) and replace `jsonl_path` once every method has run.
     Returns ({name: over_seeds summary}, {(name, seed): EvalResult})."""
     import json
-    if seeds < 1:
-        raise ValueError(f"--seeds {seeds}: must be >= 1")
+    import os
+    check_options(seeds=seeds, num_envs=num_envs)
+    partial = f"{jsonl_path}.partial"
     if jsonl_path:
-        open(jsonl_path, "w").close()
+        open(partial, "w").close()
     summaries, results = {}, {}
     for name, (policy, params) in methods.items():
         per_seed = []
         for seed in range(seeds):
             def write(idx, res, name=name, seed=seed):
                 if jsonl_path:
-                    with open(jsonl_path, "a") as f:
+                    with open(partial, "a") as f:
                         for row in _episode_rows(name, seed, prep, idx, res):
                             f.write(json.dumps(row) + "\n")
             r = evaluate(policy, params, prep.dataset, prep.settings, seed=seed, num_envs=num_envs,
@@ -756,6 +761,8 @@ def run_methods(prep: Prepared, methods: dict, *, seeds: int = 1, num_envs: int 
             results[(name, seed)] = r
             per_seed.append(summarize(r.metrics, prep.categories))
         summaries[name] = over_seeds(per_seed)
+    if jsonl_path:
+        os.replace(partial, jsonl_path)
     return summaries, results
 
 
@@ -765,10 +772,15 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
                  baselines: bool = True, cache_dir: str = ".cache", progress: bool = True) -> dict:
     """`python eval.py`: evaluate a run's checkpoint on a task (and the random / forward-only
     reference rows on the same episodes); writes <run>/eval/<task>-<goal_mode>.json (summary and
-    per-episode metrics), .episodes.jsonl (incremental) and `videos` mp4/gif files. Returns the report."""
+    per-episode metrics), .episodes.jsonl and `videos` mp4/gif files. Every argument is checked
+    before any file is touched, and each report replaces the previous one whole (temp file and
+    rename). Returns the report."""
     import json
     import os
+
+    from envs.files import write_text
     goal_mode = check_task(task, goal_mode)
+    check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps, videos=videos)
     step = resolve_checkpoint(run_dir, checkpoint, task, goal_mode)
     run = load_agent(run_dir, step)
     prep = prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
@@ -795,7 +807,6 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
         from psljax import videos as videos_lib
         report["videos"] = videos_lib.write_videos(prep, results[(name, 0)], min(videos, prep.dataset.num_episodes),
                                                    os.path.join(out_dir, "videos", f"{task}-{goal_mode}"))
-    with open(stem + ".json", "w") as f:
-        json.dump(report, f, indent=1)
+    write_text(stem + ".json", json.dumps(report, indent=1))
     report["path"] = stem + ".json"
     return report

@@ -1,6 +1,7 @@
 """From a config to the things training runs on: the frozen CLIP, the houses, the goal-view store
-and the NavEnv. Host-side set-up shared by train.py and the benchmark; checks inputs (house
-spec, store file, CLIP model) with errors naming the config field, before anything compiles.
+and the NavEnv. Host-side set-up shared by train.py and the benchmark; checks every config value
+(`psljax.config_check`), the store file and the CLIP model with errors naming the config key,
+before anything is built or compiled.
 """
 from __future__ import annotations
 
@@ -16,10 +17,11 @@ import numpy as np
 
 from envs import nav_env
 from envs.config import AgentConfig, CameraConfig, TaskConfig
-from envs.scene import generate_house, house_seeds
+from envs.scene import generate_house
 import psljax.vlm  # noqa: F401  (registers the offline default VLM 'psljax/world-small' with load_clip)
 from psljax import goal_store as gs
 from psljax.clip import CLIP_LOADERS, bundle_from_torch, encode_image, load_clip, register_clip_loader
+from psljax.config_check import parse_houses, validate
 
 # A miniature random-weight CLIP (2-layer ViT image tower at 32 px, 32-d), for CPU recipes and
 # tests: no download, builds in a second. Its embeddings are random image features: they tell
@@ -51,19 +53,6 @@ class Experiment(NamedTuple):
     clip_fn: Callable               # (image params, rgb (B, H, W, 3) in [0, 1]) -> (B, D)
     store: gs.GoalViewStore
     house_seeds: list
-
-
-def parse_houses(spec: str) -> list[int]:
-    """'split:count' or 'split:offset:count' -> house seeds (env.houses)."""
-    parts = str(spec).split(":")
-    try:
-        if len(parts) == 2:
-            return house_seeds(parts[0], int(parts[1]))
-        if len(parts) == 3:
-            return house_seeds(parts[0], int(parts[2]), int(parts[1]))
-    except ValueError as err:
-        raise ValueError(f"env.houses = {spec!r}: {err}") from err
-    raise ValueError(f"env.houses = {spec!r}: expected 'split:count' or 'split:offset:count', e.g. 'train:4'")
 
 
 def task_config(config) -> TaskConfig:
@@ -130,7 +119,9 @@ def make_house(config, seed: int):
 
 
 def build(config, cache_dir: str = ".cache") -> Experiment:
-    """CLIP, houses, goal-view store and NavEnv for `config` (host work; nothing is compiled)."""
+    """CLIP, houses, goal-view store and NavEnv for `config` (host work; nothing is compiled), after
+    `config_check.validate`."""
+    validate(config)
     seeds = parse_houses(config.env.houses)
     clip = load_vlm(config)
     task = task_config(config)

@@ -17,7 +17,7 @@ yaw, pitch, entropy (S, G, V) float32 (radians; entropy in [0, 1]); goal_xy (S, 
 Files (.npz) carry the CLIP model id, the render and selection settings, the house seeds and a
 SHA-256 of everything; loading checks all of them. CLI:
     python -m psljax.goal_store build --houses train:32 --clip RN50 --pretrained openai --out store.npz
-    python -m psljax.goal_store report store.npz zson_store.npz
+    python -m psljax.goal_store report --clip RN50 --pretrained openai store.npz zson_store.npz
 `build` writes one shard per house under `<out>.shards/` and merges them at the end, so an
 interrupted build resumes without redoing finished houses.
 """
@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.cli import cli
 from envs.config import GOAL_VIEW_HFOV_DEG, AgentConfig
 from envs.scene import GOAL_CATEGORIES
 
@@ -59,10 +60,19 @@ def view_entropy(view_emb: jax.Array, text_emb: jax.Array, temperature: float = 
         raise ValueError(f"view_entropy: text_emb must be (C >= 2, D), got shape {text_emb.shape}")
     if view_emb.shape[-1] != text_emb.shape[1]:
         raise ValueError(f"view_entropy: view dim {view_emb.shape[-1]} != text dim {text_emb.shape[1]}")
+    check_temperature(temperature, "view_entropy")
     v = _unit(view_emb)
     q = _unit(text_emb)
     logp = jax.nn.log_softmax(temperature * (v @ q.T), axis=-1)
     return -jnp.sum(jnp.exp(logp) * logp, axis=-1) / math.log(text_emb.shape[0])
+
+
+def check_temperature(temperature, where: str) -> None:
+    """ValueError unless a concrete temperature (tau of Eq. 1 and Eq. 3) is finite and > 0; a traced
+    one (inside jit) is left to the caller's own check."""
+    if not isinstance(temperature, jax.core.Tracer) and not (np.isfinite(temperature) and temperature > 0):
+        raise ValueError(f"{where}: temperature = {temperature!r}: must be a finite number > 0 (the CLIP's "
+                         f"logit scale, 100 for OpenAI CLIP)")
 
 
 def clip_temperature(clip) -> float:
@@ -455,10 +465,12 @@ def pilot_report(stores: Sequence[tuple[str, GoalViewStore]], clip) -> str:
 
 
 def _load_clip_arg(args):
+    from psljax import experiment  # noqa: F401  (registers the offline CLIPs 'psljax/world-small' and 'tiny-vit')
     from psljax.clip import load_clip
     return load_clip(args.clip, args.pretrained or None, seed=args.clip_seed)
 
 
+@cli
 def _main(argv=None) -> None:
     import argparse
 
@@ -468,8 +480,10 @@ def _main(argv=None) -> None:
     sub = p.add_subparsers(dest="command", required=True)
     for name in ("build", "report"):
         q = sub.add_parser(name)
-        q.add_argument("--clip", default="RN50", help="open_clip model name (or a registered one)")
-        q.add_argument("--pretrained", default="openai", help="tag or checkpoint file; '' for random weights")
+        q.add_argument("--clip", default="psljax/world-small",
+                       help="open_clip model name (RN50, ...) or an offline one (psljax/world-small, tiny-vit)")
+        q.add_argument("--pretrained", default="", help="tag or checkpoint file (openai, ...); '' for the model's "
+                       "default (random weights for open_clip models)")
         q.add_argument("--clip-seed", type=int, default=0, help="seed of random weights")
     b = sub.choices["build"]
     b.add_argument("--houses", required=True, help="split:count or split:offset:count, e.g. train:32")

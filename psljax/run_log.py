@@ -1,9 +1,46 @@
-"""Run logs: metrics.csv (one row per PPO update) and TensorBoard event files (tensorboardX)."""
+"""Run folders and their logs: a folder claimed by one run only, metrics.csv (one row per PPO
+update) and TensorBoard event files (tensorboardX)."""
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import os
+
+
+def _taken(path: str) -> bool:
+    """True if `path` exists and is anything but an empty folder."""
+    return os.path.exists(path) and not (os.path.isdir(path) and not os.listdir(path))
+
+
+def _taken_error(path: str) -> FileExistsError:
+    return FileExistsError(f"{path} already exists and is not empty: choose a new run folder, or continue "
+                           f"that run with --resume {path}")
+
+
+def check_unclaimed(run_dir: str) -> None:
+    """FileExistsError if `run_dir` exists and is not an empty folder (another run's, or anything)."""
+    if _taken(run_dir):
+        raise _taken_error(run_dir)
+
+
+def claim_run_dir(run_dir: str, config_json: str, unique: bool = False) -> str:
+    """Make `run_dir` this run's folder by creating its config.json exclusively (O_EXCL), so two
+    runs never share a folder, even when started in the same second. A folder that exists and is
+    not empty is FileExistsError, or with `unique` the first free one of run_dir-2, run_dir-3, ...
+    is taken. Returns the folder claimed."""
+    for n in itertools.count(1):
+        path = run_dir if n == 1 else f"{run_dir}-{n}"
+        if not _taken(path):
+            os.makedirs(path, exist_ok=True)
+            try:
+                with open(os.path.join(path, "config.json"), "x") as f:
+                    f.write(config_json)
+                return path
+            except FileExistsError:  # another run claimed it first
+                pass
+        if not unique:
+            raise _taken_error(path)
 
 
 class RunLog:

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from psljax.goal_store import load_checked_npz, save_checked_npz
+from psljax.goal_store import check_temperature, load_checked_npz, save_checked_npz
 
 PAPER_THRESHOLD = 0.8        # lambda of Sec. 4.4
 DEFAULT_CAPACITY = 100_000   # about the 0.1M vectors the paper ends with (best in its Fig. VI)
@@ -183,8 +183,11 @@ def semantic_expansion(query: jax.Array, bank: jax.Array, temperature: float, ma
     True
     """
     n, d = bank.shape
+    if n == 0:
+        raise ValueError("semantic_expansion: the bank is empty (N = 0); Eq. 3 needs at least one member")
     if query.shape[-1] != d:
         raise ValueError(f"semantic_expansion: query dim {query.shape[-1]} != bank dim {d}")
+    check_temperature(temperature, "semantic_expansion")
     if mask is not None and mask.shape != (n,):
         raise ValueError(f"semantic_expansion: mask shape {mask.shape} != ({n},)")
     if chunk_size is not None and chunk_size < 1:
@@ -253,6 +256,7 @@ def retrieve_goal(bank: SupportBank, query, temperature: float, *, nearest: bool
                          f"{bank.embeddings.shape[1]}")
     if not bool(jnp.all(jnp.isfinite(query))):
         raise ValueError("retrieve_goal: query holds non-finite values")
+    check_temperature(temperature, "retrieve_goal")
     return _retrieve(query, bank.embeddings, bank.mask, jnp.float32(temperature), nearest, chunk_size)
 
 

@@ -17,7 +17,10 @@ import csv
 import json
 import os
 
+from envs.cli import cli
+from envs.files import replacing, write_text
 from psljax import evaluate as ev
+from psljax.checkpoint import DamagedCheckpoint
 
 
 def best_row(rows: list[dict]) -> dict:
@@ -42,51 +45,62 @@ def plot(rows: list[dict], path: str, title: str) -> None:
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
+    with replacing(path, "wb") as f:
+        fig.savefig(f, format="png")
     plt.close(fig)
 
 
 def sweep(run_dir: str, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
           seeds: int = 1, num_envs: int | None = None, deterministic: bool = False, max_steps: int | None = None,
           cache_dir: str = ".cache", progress: bool = True) -> dict:
-    """Evaluate every checkpoint of `run_dir` on `task` (module docstring); returns
-    {rows, best, csv, png, best_file, table}."""
+    """Evaluate every checkpoint of `run_dir` on `task` (module docstring); a damaged checkpoint is
+    reported and skipped, the others are still evaluated and written. Returns {rows, best, damaged
+    ({step: message}), csv, png, best_file, table}."""
     goal_mode = ev.check_task(task, goal_mode)
-    steps = ev.checkpoint_steps(run_dir)
-    first = ev.load_agent(run_dir, steps[0])
-    prep = ev.prepare(first, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
-                      cache_dir=cache_dir)
-    policy = first.policy(deterministic)
-    out_dir = os.path.join(run_dir, "eval")
-    os.makedirs(out_dir, exist_ok=True)
-    stem = os.path.join(out_dir, f"sweep-{task}-{goal_mode}")
-    rows = []
-    for step in steps:
-        run = first if step == steps[0] else ev.load_agent(run_dir, step, clip=first.clip)
+    ev.check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps)
+    stem = os.path.join(run_dir, "eval", f"sweep-{task}-{goal_mode}")
+    rows, damaged, prep, clip = [], {}, None, None
+    for step in ev.checkpoint_steps(run_dir):
+        try:
+            run = ev.load_agent(run_dir, step, clip=clip)
+        except DamagedCheckpoint as err:
+            damaged[step] = str(err)
+            print(f"skipped: {err}")
+            continue
+        if prep is None:  # the first readable checkpoint sets up the episodes and the policy
+            prep = ev.prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
+                              cache_dir=cache_dir)
+            clip, policy = run.clip, run.policy(deterministic)
+            os.makedirs(os.path.dirname(stem), exist_ok=True)
         summary, _ = ev.run_methods(prep, {"agent": (policy, run.params)}, seeds=seeds, num_envs=num_envs,
                                     jsonl_path=f"{stem}-{step}.episodes.jsonl", progress=progress)
         o = summary["agent"]["overall"]
         rows.append({"step": step, "env_steps": run.env_steps,
                      **{m: o[m]["mean"] for m in ("success", "spl", "soft_spl", "distance_to_goal")}})
+    if not rows:
+        raise DamagedCheckpoint(f"{run_dir}: every checkpoint is damaged; the first: {next(iter(damaged.values()))}")
     best = best_row(rows)
     for r in rows:
         r["best"] = int(r is best)
-    with open(stem + ".csv", "w", newline="") as f:
+    with replacing(stem + ".csv", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     plot(rows, stem + ".png", f"{os.path.basename(os.path.normpath(run_dir))}: {task} ({goal_mode})")
     best_path = ev.best_file(run_dir, task, goal_mode)
-    with open(best_path, "w") as f:
-        json.dump({"step": best["step"], "env_steps": best["env_steps"], "task": task, "goal_mode": goal_mode,
-                   "episodes_file": prep.episodes_path, "success": best["success"], "spl": best["spl"]}, f, indent=1)
+    write_text(best_path, json.dumps({"step": best["step"], "env_steps": best["env_steps"], "task": task,
+                                      "goal_mode": goal_mode, "episodes_file": prep.episodes_path,
+                                      "success": best["success"], "spl": best["spl"],
+                                      "damaged_steps": sorted(damaged)}, indent=1))
     lines = ["| step | env steps | SR | SPL | best |", "| --- | --- | --- | --- | --- |"]
     lines += [f"| {r['step']} | {r['env_steps']} | {r['success']:.1f} | {r['spl']:.1f} | {'*' if r['best'] else ''} |"
               for r in rows]
-    return {"rows": rows, "best": best, "csv": stem + ".csv", "png": stem + ".png", "best_file": best_path,
-            "table": "\n".join(lines)}
+    lines += [f"| {step} | damaged: not evaluated | | | |" for step in damaged]
+    return {"rows": rows, "best": best, "damaged": damaged, "csv": stem + ".csv", "png": stem + ".png",
+            "best_file": best_path, "table": "\n".join(lines)}
 
 
+@cli
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--run", required=True)

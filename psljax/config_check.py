@@ -1,0 +1,154 @@
+"""Every config value checked against its range in one place, before anything expensive runs.
+
+`validate(config)` raises ValueError naming the key the user typed (`env.image_size = 0: must be
+an integer >= 1`), for a recipe, a command-line override or a run's config.json alike; train.py
+and `psljax.experiment.build` call it before houses, goal-view stores or compiles. Unknown and
+missing keys are errors too, so a misspelt recipe field is not silently ignored.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import Any, Callable, NamedTuple
+
+from ml_collections import ConfigDict
+
+from envs.rewards import REWARD_TYPES
+from envs.scene import house_seeds
+
+
+class Rule(NamedTuple):
+    """want: what a valid value is, in words; ok(value) -> bool."""
+
+    want: str
+    ok: Callable[[Any], bool]
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def integer(lo: int, hi: int | None = None) -> Rule:
+    want = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+    return Rule(want, lambda v: _is_int(v) and v >= lo and (hi is None or v <= hi))
+
+
+def number(lo: float = -math.inf, hi: float = math.inf, *, lo_open: bool = False, hi_open: bool = False) -> Rule:
+    """A finite number in the interval from lo to hi (open ends where asked)."""
+    if hi == math.inf:
+        want = f"a finite number {'>' if lo_open else '>='} {lo:g}"
+    else:
+        want = f"a finite number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    return Rule(want, lambda v: _is_number(v) and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi))
+
+
+def one_of(*choices) -> Rule:
+    return Rule(f"one of {choices}", lambda v: v in choices)
+
+
+def sequence(item: Rule, min_len: int = 0) -> Rule:
+    return Rule(f"a list of {'at least one ' if min_len else ''}{item.want.removeprefix('a ')}",
+                lambda v: isinstance(v, (list, tuple)) and len(v) >= min_len and all(item.ok(x) for x in v))
+
+
+BOOL = Rule("true or false", lambda v: isinstance(v, bool))
+TEXT = Rule("a string", lambda v: isinstance(v, str))
+NAME = Rule("a non-empty string without '/' (it names the run folder)",
+            lambda v: isinstance(v, str) and v.strip() != "" and "/" not in v and v not in (".", ".."))
+POSITIVE = integer(1)
+
+# Every key of a recipe (configs/base.py) and the values it may take.
+SCHEMA: dict[str, Rule] = {
+    "name": NAME, "seed": integer(0), "total_steps": POSITIVE, "distributed": BOOL,
+    **{f"agent.{k}": POSITIVE for k in ("encoder_width", "encoder_groups", "encoder_size", "embed_dim", "spm_out",
+                                        "action_embed", "core_hidden", "core_layers")},
+    "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
+    "agent.dtype": TEXT,  # their values: networks.AgentConfig
+    "clip.name": Rule("a non-empty string", lambda v: isinstance(v, str) and v != ""),
+    "clip.pretrained": Rule("a string or None", lambda v: v is None or isinstance(v, str)),
+    "clip.seed": integer(0), "clip.dtype": one_of("float32", "bfloat16", "float16"),
+    "env.houses": TEXT,  # its value: parse_houses
+    "env.num_rooms": Rule("0 (drawn per house) or an integer in [2, 8]", lambda v: _is_int(v) and (v == 0 or 2 <= v <= 8)),
+    "env.num_goals": POSITIVE, "env.goal_seed": integer(0), "env.reward_type": one_of(*REWARD_TYPES),
+    "env.max_steps": POSITIVE, "env.image_size": POSITIVE, "env.hfov_deg": number(0, 180, lo_open=True, hi_open=True),
+    "env.min_geodesic": number(0), "env.max_geodesic": number(0, lo_open=True), "env.goal_rgb": BOOL,
+    "env.goal_store": TEXT,
+    "store.gvs": BOOL, "store.pitches_deg": sequence(number(-90, 90), min_len=1), "store.num_yaws": POSITIVE,
+    "store.num_keep": POSITIVE, "store.image_size": integer(8),
+    "store.temperature": Rule("0 (the CLIP's logit scale) or a finite number > 0", lambda v: _is_number(v) and v >= 0),
+    **{f"ppo.{k}": POSITIVE for k in ("num_envs", "rollout_len", "epochs", "num_minibatches", "updates_per_chunk")},
+    "ppo.gamma": number(0, 1, lo_open=True), "ppo.gae_lambda": number(0, 1), "ppo.clip_eps": number(0, lo_open=True),
+    "ppo.clip_value_loss": BOOL, "ppo.entropy_coef": number(0), "ppo.value_coef": number(0),
+    "ppo.lr": number(0, lo_open=True), "ppo.adam_eps": number(0, lo_open=True), "ppo.weight_decay": number(0),
+    "ppo.max_grad_norm": number(0, lo_open=True), "ppo.normalize_advantages": BOOL,
+    "augment.enabled": BOOL, "augment.jitter": number(0, 1), "augment.pad": integer(0),
+    "support_bank.enabled": BOOL, "support_bank.threshold": number(-1, 1), "support_bank.capacity": POSITIVE,
+    "log.checkpoint_every": POSITIVE, "log.keep_checkpoints": POSITIVE, "log.tensorboard": BOOL,
+}
+
+
+def flat_items(config, prefix: str = "") -> dict:
+    """{'section.key': value} of a nested ConfigDict (or dict)."""
+    out = {}
+    for k, v in config.items():
+        out.update(flat_items(v, f"{prefix}{k}.") if isinstance(v, (ConfigDict, dict)) else {f"{prefix}{k}": v})
+    return out
+
+
+def parse_houses(spec: str) -> list[int]:
+    """'split:count' or 'split:offset:count' (env.houses) -> house seeds, at least one."""
+    parts = str(spec).split(":")
+    if len(parts) in (2, 3) and all(p.isdigit() for p in parts[1:]) and int(parts[-1]) > 0:
+        try:
+            return house_seeds(parts[0], int(parts[-1]), int(parts[1]) if len(parts) == 3 else 0)
+        except ValueError as err:
+            raise ValueError(f"env.houses = {spec!r}: {err}") from None
+    raise ValueError(f"env.houses = {spec!r}: expected 'split:count' or 'split:offset:count' with count >= 1, "
+                     f"e.g. 'train:4'")
+
+
+def validate(config) -> None:
+    """Raise ValueError naming the first config key whose value is missing, unknown or out of
+    range (SCHEMA), or that contradicts another key. Cheap: builds nothing."""
+    from psljax.networks import agent_config
+
+    values = flat_items(config)
+    unknown = sorted(set(values) - set(SCHEMA))
+    if unknown:
+        raise ValueError(f"unknown config key {unknown[0]!r}" + (f" (and {len(unknown) - 1} more)" if unknown[1:] else ""))
+    for key, rule in SCHEMA.items():
+        if key not in values:
+            raise ValueError(f"config has no key {key!r} (every recipe starts from configs/base.py)")
+        if not rule.ok(values[key]):
+            raise ValueError(f"{key} = {values[key]!r}: must be {rule.want}")
+    env, store = config.env, config.store
+    if env.max_geodesic <= env.min_geodesic:
+        raise ValueError(f"env.max_geodesic = {env.max_geodesic!r}: must be > env.min_geodesic = {env.min_geodesic!r}")
+    views = store.num_yaws * len(store.pitches_deg)
+    if store.gvs and store.num_keep > views:
+        raise ValueError(f"store.num_keep = {store.num_keep}: must be <= store.num_yaws x len(store.pitches_deg) "
+                         f"= {views} (the candidate views per goal)")
+    parse_houses(env.houses)
+    agent_config(config.agent)
+
+
+def load_run_config(run_dir: str) -> ConfigDict:
+    """The ConfigDict of `<run_dir>/config.json`; one-line errors for a folder that is not a run
+    and for a config.json that is not JSON."""
+    path = os.path.join(run_dir, "config.json")
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{run_dir}: no config.json (not a run folder made by train.py)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not JSON ({err}); restore it from a copy, or from the config saved "
+                         f"with each checkpoint (checkpoints/<step>/meta)") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object of config sections, got a {type(data).__name__}")
+    return ConfigDict(data)
