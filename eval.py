@@ -27,7 +27,7 @@ def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", help="run directory made by train.py")
     p.add_argument("--task", choices=tuple(TASKS))
-    p.add_argument("--checkpoint", default="latest", help="STEP (update number), 'best' (after a sweep) or 'latest'")
+    p.add_argument("--checkpoint", default=None, help="STEP (update number), 'best' (after a sweep) or 'latest' (default)")
     p.add_argument("--episodes", default=None, help="episode dataset file (json.gz)")
     p.add_argument("--goal-mode", choices=GOAL_MODES, default=None, help="text goals: sei (default), text, nearest")
     p.add_argument("--seeds", type=int, default=1, help="repeat with seeds 0..N-1; report mean and std")
@@ -43,6 +43,12 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if not args.list_tasks and (not args.run or not args.task):
         p.error("--run and --task are required (or --list-tasks)")
+    if args.all_checkpoints:
+        ignored = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--videos", args.videos),
+                                            ("--no-baselines", args.no_baselines)) if given]
+        if ignored:
+            raise ValueError(f"--all-checkpoints evaluates every checkpoint without videos or baselines: drop "
+                             f"{', '.join(ignored)}")
     return args
 
 

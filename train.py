@@ -179,8 +179,8 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     config_json = config.to_json(indent=1)
     if resume:
         step = checkpoint.check_compatible(run_dir, json.loads(config_json))
-    elif not unique:
-        run_log.check_unclaimed(run_dir)
+    else:
+        run_log.check_claimable(run_dir, unique)
 
     t0 = time.time()
     ex = experiment.build(config, cache_dir)

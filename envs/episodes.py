@@ -859,7 +859,10 @@ def main(argv=None) -> None:
     parser.add_argument("--no-scenes", action="store_true", help="do not write scenes/{seed}.json beside the dataset")
     args = parser.parse_args(argv)
     if args.num_episodes < 1 or args.num_houses < 1:
-        parser.error("--num-episodes and --num-houses must be >= 1")
+        raise ValueError(f"--num-episodes {args.num_episodes}, --num-houses {args.num_houses}: both must be >= 1")
+    if not 0 <= args.min_geodesic < args.max_geodesic:
+        raise ValueError(f"--min-geodesic {args.min_geodesic}, --max-geodesic {args.max_geodesic}: need "
+                         f"0 <= min < max (m)")
     task = TaskConfig(min_geodesic=args.min_geodesic, max_geodesic=args.max_geodesic)
     out = args.out or os.path.join("data", "datasets", args.task, args.split, f"{args.split}.json.gz")
     scenes = [generate_house(s) for s in house_seeds(args.split, args.num_houses)]

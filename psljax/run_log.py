@@ -6,6 +6,7 @@ import csv
 import itertools
 import math
 import os
+import tempfile
 
 
 def _taken(path: str) -> bool:
@@ -18,9 +19,15 @@ def _taken_error(path: str) -> FileExistsError:
                            f"that run with --resume {path}")
 
 
-def check_unclaimed(run_dir: str) -> None:
-    """FileExistsError if `run_dir` exists and is not an empty folder (another run's, or anything)."""
-    if _taken(run_dir):
+def check_claimable(run_dir: str, unique: bool = False) -> None:
+    """Before anything is built: OSError naming the folder if run_dir's parent cannot be created or
+    written (a read-only --workdir), and without `unique`, FileExistsError if run_dir exists and is
+    not an empty folder. Creates at most the parent folder."""
+    parent = os.path.dirname(os.path.abspath(run_dir))
+    os.makedirs(parent, exist_ok=True)
+    with tempfile.TemporaryFile(dir=parent):
+        pass
+    if not unique and _taken(run_dir):
         raise _taken_error(run_dir)
 
 

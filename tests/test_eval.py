@@ -17,11 +17,12 @@ import pytest
 
 import eval as eval_cli
 from configs.tiny import get_config
+from conftest import damage_checkpoint
 from envs import episodes, geodesic, physics, render
 from envs.config import TaskConfig
 from envs.physics import MOVE_FORWARD, STOP
 from envs.scene import generate_house, house_seeds
-from psljax import checkpoint, experiment, networks
+from psljax import checkpoint, experiment, networks, sweep
 from psljax import evaluate as ev
 from psljax import support_bank as sb
 
@@ -257,6 +258,22 @@ def test_videos_and_sweep_files_are_valid(run_dir, data_dir):
     assert png.ndim == 3 and png.shape[0] > 100
     best = json.load(open(out["best_file"]))
     assert ev.resolve_checkpoint(run_dir, "best", "objectnav", "sei") == best["step"] == out["best"]["step"]
+
+
+def test_sweep_goes_past_a_damaged_checkpoint(tmp_path, run_dir, data_dir):
+    """Checkpoint 1's state damaged: the sweep reports it, still evaluates checkpoint 2 and writes
+    the CSV, the plot and the best file."""
+    other = tmp_path / "run"
+    shutil.copytree(run_dir, other, ignore=shutil.ignore_patterns("eval"))
+    damage_checkpoint(other, 1, "state")
+    out = sweep.sweep(str(other), "objectnav", episodes_path=str(data_dir / "objectnav" / "val.json.gz"),
+                      max_steps=MAX_STEPS, num_envs=NUM_ENVS, progress=False)
+    assert list(out["damaged"]) == [1] and "checkpoint 1 (" in out["damaged"][1]
+    rows = open(out["csv"]).read().splitlines()
+    assert len(rows) == 2 and rows[1].startswith("2,") and rows[1].endswith(",1")
+    best = json.load(open(out["best_file"]))
+    assert best["step"] == 2 and best["damaged_steps"] == [1] and os.path.exists(out["png"])
+    assert "| 1 | damaged: not evaluated |" in out["table"]
 
 
 # ------------------------------------------------------------------ bad input, before compilation
