@@ -16,6 +16,7 @@ import pytest
 
 import train
 from configs.tiny import get_config
+from conftest import damage_checkpoint
 from psljax import checkpoint, experiment
 
 
@@ -56,13 +57,24 @@ def test_resume_continues_exactly(tmp_path, cache_dir):
     assert saved["ppo"]["num_envs"] == config.ppo.num_envs
 
 
-def test_checkpoint_of_another_architecture_is_refused_before_building(tmp_path, cache_dir):
+def test_bad_resumes_change_nothing(tmp_path, cache_dir):
     config = get_config()
     config.total_steps = config.ppo.num_envs * config.ppo.rollout_len * 2
     train.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
     config.agent.core_hidden = 32
     with pytest.raises(ValueError, match=r"agent.core_hidden: 64 \(checkpoint\) vs 32 \(now\)"):
         train.train(config, str(tmp_path), resume=True, cache_dir="/nonexistent/never-built", progress=False)
+
+
+    # a damaged checkpoint, found only after the houses and store are built: one line naming it, and
+    # the run's config.json keeps the values it had (it was rewritten before the restore once)
+    config = get_config()
+    config.total_steps *= 10
+    saved = (tmp_path / "config.json").read_text()
+    damage_checkpoint(tmp_path, 2, "state")
+    with pytest.raises(checkpoint.DamagedCheckpoint, match="checkpoint 2 .* is damaged"):
+        train.train(config, str(tmp_path), resume=True, cache_dir=cache_dir, progress=False)
+    assert (tmp_path / "config.json").read_text() == saved
 
 
 def test_training_beats_a_random_policy(tmp_path, cache_dir):
