@@ -57,6 +57,9 @@ class CameraConfig:
         return math.radians(self.hfov_deg)
 
 
+# Forms of the ImageNav angle reward (envs.rewards docstring).
+ANGLE_REWARDS = ("gated", "atg_fix")
+
 # ZSON renders goal views at HFOV 90 (REFERENCE.md).
 GOAL_VIEW_HFOV_DEG = 90.0
 
@@ -73,7 +76,7 @@ class TaskConfig:
     slack_reward: float = -0.01       # -gamma_delay
     min_geodesic: float = 1.0         # m, ImageNav episode sampling
     max_geodesic: float = 10.0        # m
-    angle_reward: str = "gated"       # envs.rewards.ANGLE_REWARDS
+    angle_reward: str = "gated"       # ANGLE_REWARDS (envs.rewards docstring)
 
     def __post_init__(self):
         _check(isinstance(self.max_steps, int) and self.max_steps > 0, "task", "max_steps", self.max_steps,
@@ -83,8 +86,8 @@ class TaskConfig:
                "in (0, 180]")
         _check(0 <= self.min_geodesic < self.max_geodesic, "task", "min_geodesic", self.min_geodesic,
                "in [0, max_geodesic)")
-        _check(self.angle_reward in ("gated", "atg_fix"), "task", "angle_reward", self.angle_reward,
-               "'gated' or 'atg_fix'")
+        _check(self.angle_reward in ANGLE_REWARDS, "task", "angle_reward", self.angle_reward,
+               f"one of {ANGLE_REWARDS}")
 
 
 # ObjectNav / InstanceNav success radius around a viewpoint (REFERENCE.md).

@@ -23,7 +23,7 @@ import math
 import jax.numpy as jnp
 
 from envs import metrics
-from envs.config import TaskConfig
+from envs.config import ANGLE_REWARDS, TaskConfig  # noqa: F401  (ANGLE_REWARDS re-exported)
 
 REWARD_TYPES = ("zson", "psl")
 REWARD_TERMS = ("success", "angle_success", "distance", "angle", "slack")

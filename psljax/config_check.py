@@ -14,8 +14,9 @@ from typing import Any, Callable, NamedTuple
 
 from ml_collections import ConfigDict
 
-from envs.rewards import REWARD_TYPES
+from envs.rewards import ANGLE_REWARDS, REWARD_TYPES
 from envs.scene import house_seeds
+from psljax.ppo import TRUNCATIONS
 
 
 class Rule(NamedTuple):
@@ -68,13 +69,14 @@ SCHEMA: dict[str, Rule] = {
     **{f"agent.{k}": POSITIVE for k in ("encoder_width", "encoder_groups", "encoder_size", "embed_dim", "spm_out",
                                         "action_embed", "core_hidden", "core_layers")},
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
-    "agent.dtype": TEXT,  # their values: networks.AgentConfig
+    "agent.dtype": TEXT, "agent.encoder_pool": TEXT, "agent.spm_product": BOOL,  # their values: networks.AgentConfig
     "clip.name": Rule("a non-empty string", lambda v: isinstance(v, str) and v != ""),
     "clip.pretrained": Rule("a string or None", lambda v: v is None or isinstance(v, str)),
     "clip.seed": integer(0), "clip.dtype": one_of("float32", "bfloat16", "float16"),
     "env.houses": TEXT,  # its value: parse_houses
     "env.num_rooms": Rule("0 (drawn per house) or an integer in [2, 8]", lambda v: _is_int(v) and (v == 0 or 2 <= v <= 8)),
     "env.num_goals": POSITIVE, "env.goal_seed": integer(0), "env.reward_type": one_of(*REWARD_TYPES),
+    "env.angle_reward": one_of(*ANGLE_REWARDS),
     "env.max_steps": POSITIVE, "env.image_size": POSITIVE, "env.hfov_deg": number(0, 180, lo_open=True, hi_open=True),
     "env.min_geodesic": number(0), "env.max_geodesic": number(0, lo_open=True), "env.goal_rgb": BOOL,
     "env.goal_store": TEXT,
@@ -86,6 +88,7 @@ SCHEMA: dict[str, Rule] = {
     "ppo.clip_value_loss": BOOL, "ppo.entropy_coef": number(0), "ppo.value_coef": number(0),
     "ppo.lr": number(0, lo_open=True), "ppo.adam_eps": number(0, lo_open=True), "ppo.weight_decay": number(0),
     "ppo.max_grad_norm": number(0, lo_open=True), "ppo.normalize_advantages": BOOL,
+    "ppo.truncation": one_of(*TRUNCATIONS),
     "augment.enabled": BOOL, "augment.jitter": number(0, 1), "augment.pad": integer(0),
     "support_bank.enabled": BOOL, "support_bank.threshold": number(-1, 1), "support_bank.capacity": POSITIVE,
     "log.checkpoint_every": POSITIVE, "log.keep_checkpoints": POSITIVE, "log.tensorboard": BOOL,
