@@ -21,7 +21,8 @@ import numpy as np
 
 from envs import physics, render
 from envs.config import CameraConfig, TaskConfig
-from envs.nav_env import NUM_ACTIONS, NavEnv, build_houses, random_goal_views
+from envs.episodes import build_episode_space
+from envs.nav_env import NUM_ACTIONS, ImageNavSampler, NavEnv, build_houses, random_goal_views
 from envs.scene import generate_house, house_seeds
 
 
@@ -116,7 +117,8 @@ def main(argv=None) -> dict:
     device = jax.devices()[0]
     t0 = time.perf_counter()
     scenes = pick_houses(args.num_houses, args.house_primitives)
-    houses = build_houses(scenes, args.num_goals)
+    houses = build_houses(scenes)
+    space = build_episode_space(scenes, args.num_goals)
     build_s = time.perf_counter() - t0
     figures = {
         "device": f"{device.platform}:{device.device_kind}", "num_envs": args.num_envs, "steps": args.steps,
@@ -132,10 +134,10 @@ def main(argv=None) -> dict:
         figures["rows"].append({"what": what, "size": size, **result})
         print(f"{what:<28}{size or '-':>6}{result['compile_s']:>11.1f}{result['steps_per_s']:>14,.0f}", flush=True)
 
-    goal_views = random_goal_views(houses, num_views=4, dim=64, seed=0)
+    sampler = ImageNavSampler(space, random_goal_views(space, num_views=4, dim=64, seed=0))
     for i, size in enumerate(args.size):
         camera = CameraConfig(height=size, width=size)
-        env = NavEnv(houses, goal_views, reward_type=args.reward_type, task=TaskConfig(), camera=camera,
+        env = NavEnv(houses, sampler, reward_type=args.reward_type, task=TaskConfig(), camera=camera,
                      render_options=None if args.render_method is None else {"method": args.render_method})
         states = jax.jit(NavEnv.reset_batch)(env, jax.random.split(jax.random.key(0), args.num_envs))
         if i == 0:

@@ -1,9 +1,11 @@
 """Batch evaluation on episode datasets (paper Sec. 5): every episode of a batch runs as one parallel
 environment in one jitted program, a `lax.scan` over steps of vmapped episodes.
 
-Evaluation starts each episode from its dataset start pose and goal (no random reset) and freezes
-an episode once it ends (STOP, or `max_steps` actions): its state, metrics and recurrent state no
-longer change, and its later actions are recorded as STOP. Metrics follow habitat
+Evaluation steps training's environment, `envs.nav_env.NavEnv`, over the dataset's episodes
+(`DatasetEpisodes`): each episode starts from its dataset start pose and goal (no random reset),
+and `FreezeDone` freezes an episode once it ends (STOP, or `max_steps` actions): its state and
+metrics no longer change, and its later actions are recorded as STOP. The agent acts through
+`psljax.policy`, as in training (without augmentation). Metrics follow habitat
 (`envs.metrics`): success = STOP with geodesic distance to the nearest goal point below the task's
 success distance (ImageNav 1.0 m to the goal position, ObjectNav / InstanceNav 0.1 m to a
 viewpoint), spl, soft_spl, distance_to_goal (m, at the end), num_steps.
@@ -19,8 +21,8 @@ paper's "without SEI" row), 'nearest' the nearest bank member.
 Randomness: episode e of seed s draws its step-t action with key fold_in(fold_in(key(s), e), t),
 so an episode's actions do not depend on which batch it ran in.
 
-    policy = agent_policy(agent_cfg, clip_fn, deterministic=False)
-    result = evaluate(policy, (agent_params, frozen), dataset, settings, seed=0)
+    run = load_policy(run_dir)                    # psljax.policy
+    result = evaluate(run.policy, run.params, dataset, settings, seed=0)
     result.metrics["success"]   # (E,) per episode
 """
 from __future__ import annotations
@@ -35,38 +37,16 @@ import numpy as np
 import tqdm
 
 from envs import episodes as episodes_lib
-from envs import metrics, mjcf, physics, render
-from envs.config import OBJECT_SUCCESS_DISTANCE, AgentConfig, CameraConfig, TaskConfig
+from envs import nav_env, render
+from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.physics import MOVE_FORWARD, NUM_ACTIONS, STOP
 from envs.scene import Scene, stack_scenes
+from psljax import policy as policy_lib
+from psljax.policy import Policy
+from psljax.tasks import GOAL_MODES, TASK_NOTES, TASKS, check_task, success_distance  # noqa: F401  (eval.py's names)
 
-# task -> (episode dataset kind, goal kind)
-TASKS = {"imagenav": ("imagenav", "image"), "objectnav": ("objectnav", "text"),
-         "instancenav_image": ("instancenav", "image"), "instancenav_text": ("instancenav", "text")}
-TASK_NOTES = {"imagenav": "goal image from the agent's own camera; success within 1.0 m of the goal",
-              "objectnav": "text goal = category; any instance; success within 0.1 m of a viewpoint",
-              "instancenav_image": "goal image from a camera unlike the agent's; one instance; 0.1 m",
-              "instancenav_text": "intrinsic + extrinsic description; one instance; 0.1 m"}
-GOAL_MODES = ("sei", "text", "nearest")
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "collisions")
 PERCENT = ("success", "spl", "soft_spl")  # reported in percent, as in the paper
-
-
-def check_task(task: str, goal_mode: str | None = None) -> str:
-    """The goal mode used for `task` ('image' for image goals); ValueError naming a bad value."""
-    if task not in TASKS:
-        raise ValueError(f"task = {task!r}: expected one of {tuple(TASKS)}")
-    if TASKS[task][1] == "image":
-        return "image"
-    goal_mode = goal_mode or "sei"
-    if goal_mode not in GOAL_MODES:
-        raise ValueError(f"goal mode = {goal_mode!r}: expected one of {GOAL_MODES} for the text task {task}")
-    return goal_mode
-
-
-def success_distance(task: str) -> float:
-    """Success radius (m): 1.0 to the ImageNav goal, 0.1 to an object viewpoint (REFERENCE.md)."""
-    return TaskConfig.success_distance if TASKS[task][0] == "imagenav" else OBJECT_SUCCESS_DISTANCE
 
 
 def dataset_kind(eps: list[dict]) -> str:
@@ -76,74 +56,36 @@ def dataset_kind(eps: list[dict]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# The evaluation world and the pure rollout.
+# The evaluation world and the batched rollout.
 
 
 @flax.struct.dataclass
 class EvalDataset:
-    """E episodes over S houses with their goals, as device arrays.
+    """E episodes over S houses: houses (`envs.nav_env.Houses`, stacked for the renderer and
+    physics) and source (`envs.nav_env.DatasetEpisodes`: starts, goal embeddings (E, D), goal
+    images (E, H, W, 3) uint8 or None (only agents that read the goal image need them), distance
+    fields to every goal point, success radii)."""
 
-    packed: the renderer's stacked PackedScene (S, ...); geoms: physics.WorldGeoms (S, ...);
-    episodes: envs.episodes.EvalEpisodes; goal (E, D) float32 goal embeddings;
-    goal_rgb (E, H, W, 3) uint8 goal images at the agent's camera size, or None (only agents that
-    read the goal image need them).
-    """
-
-    packed: Any
-    geoms: Any
-    episodes: episodes_lib.EvalEpisodes
-    goal: Any
-    goal_rgb: Any = None
+    houses: nav_env.Houses
+    source: nav_env.DatasetEpisodes
 
     @property
     def num_episodes(self) -> int:
-        return int(self.goal.shape[0])
+        return self.source.num_episodes
 
 
 class EvalSettings(NamedTuple):
-    """Static settings of a rollout: max_steps actions per episode, the success radius (m), the
-    agent's camera and body."""
+    """Static settings of a rollout: max_steps actions per episode, the agent's camera and body."""
 
     max_steps: int
-    success_distance: float
     camera: CameraConfig = CameraConfig()
     agent: AgentConfig = AgentConfig()
 
 
-class Policy(NamedTuple):
-    """init_carry(B) -> recurrent state; act(params, obs, carry, keys (B,)) -> (actions (B,) int32,
-    carry). obs: rgb (B, H, W, 3) uint8, depth (B, H, W, 1) m, goal (B, D), goal_rgb (B, H, W, 3)
-    uint8 when the dataset has goal images, prev_action (B,) int32, first (B,) bool."""
-
-    init_carry: Callable
-    act: Callable
-
-
-@flax.struct.dataclass
-class EvalState:
-    """B running episodes. index (B,) into the dataset; key (B,) per-episode keys; xy (B, 2),
-    yaw, pitch (B,) pose; distance (B,) m; stats: metrics.EpisodeStats (B,); done (B,) bool;
-    result: {metric: (B,)} (the final metrics once done); carry, prev_action, first: the policy's."""
-
-    index: Any
-    key: Any
-    xy: Any
-    yaw: Any
-    pitch: Any
-    distance: Any
-    stats: metrics.EpisodeStats
-    done: Any
-    result: dict
-    carry: Any
-    prev_action: Any
-    first: Any
-
-
-def build_dataset(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, goal, goal_rgb=None,
-                  agent: AgentConfig = AgentConfig()) -> EvalDataset:
-    """Stack the houses for the renderer and physics (as `envs.nav_env.build_houses` does, without
-    a training goal pool) beside the episodes and their goal embeddings (E, D)."""
-    max_geoms = max(physics.DEFAULT_SLOTS, max(len(mjcf.collision_proxies(s, agent)) for s in scenes))
+def build_dataset(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, goal, success_distance: float,
+                  goal_rgb=None, agent: AgentConfig = AgentConfig()) -> EvalDataset:
+    """Stack the houses (`envs.nav_env.build_houses`) beside the episodes, their goal embeddings
+    (E, D), optional goal images and the success radius (m) of every episode."""
     goal = jnp.asarray(goal, jnp.float32)
     if goal.ndim != 2 or goal.shape[0] != ev.house.shape[0]:
         raise ValueError(f"goal embeddings have shape {goal.shape}: expected ({ev.house.shape[0]}, D)")
@@ -151,89 +93,48 @@ def build_dataset(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, goal, goal
     f = ev.goal_field.shape[0]
     padded = jnp.zeros((max(8, 1 << (f - 1).bit_length()),) + ev.goal_field.shape[1:], ev.goal_field.dtype)
     ev = ev.replace(goal_field=padded.at[:f].set(ev.goal_field))
-    return jax.tree.map(jnp.asarray, EvalDataset(
-        packed=stack_scenes(scenes), geoms=physics.build_world_geoms(scenes, max_geoms, agent), episodes=ev,
-        goal=goal, goal_rgb=None if goal_rgb is None else jnp.asarray(goal_rgb)))
+    source = nav_env.DatasetEpisodes(ev, goal, None if goal_rgb is None else jnp.asarray(goal_rgb),
+                                     jnp.full(goal.shape[:1], success_distance, jnp.float32))
+    return jax.tree.map(jnp.asarray, EvalDataset(nav_env.build_houses(scenes, agent=agent), source))
 
 
-def _where(cond, new, old):
-    def pick(a, b):
-        c = cond.reshape(cond.shape + (1,) * (a.ndim - cond.ndim))
-        return jnp.where(c, a, b)
-    return jax.tree.map(pick, new, old)
+def eval_env(dataset: EvalDataset, settings: EvalSettings) -> nav_env.FreezeDone:
+    """The environment evaluation steps: NavEnv over the dataset's episodes with the settings'
+    time limit, camera and body (goal images when the dataset has them), under FreezeDone."""
+    return nav_env.FreezeDone(nav_env.NavEnv(
+        dataset.houses, dataset.source, task=TaskConfig(max_steps=settings.max_steps), agent=settings.agent,
+        camera=settings.camera, goal_rgb=dataset.source.goal_rgb is not None))
 
 
-def _observe(data: EvalDataset, s: EvalState, settings: EvalSettings) -> dict:
-    cam = settings.camera
-    house = data.episodes.house[s.index]
-    position = jnp.concatenate([s.xy, jnp.full(s.xy.shape[:-1] + (1,), settings.agent.camera_height)], -1)
-    rgb, depth = render.render_batch(data.packed, house, position, s.yaw, s.pitch, height=cam.height,
-                                     width=cam.width, hfov_deg=cam.hfov_deg, max_depth=cam.max_depth)
-    obs = {"rgb": jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8), "depth": depth[..., None],
-           "goal": data.goal[s.index], "prev_action": s.prev_action, "first": s.first}
-    if data.goal_rgb is not None:
-        obs["goal_rgb"] = data.goal_rgb[s.index]
-    return obs
+@flax.struct.dataclass
+class Rollout:
+    """B running episodes: env (the NavEnv State, (B,)); carry (the policy's); key (B,) per-episode keys."""
 
-
-def _distance(ev: episodes_lib.EvalEpisodes, index, xy):
-    """Geodesic distance (B,) m of points xy (B, 2) to the nearest goal point of episodes index (B,)."""
-    return jax.vmap(lambda i, p: episodes_lib.eval_distance(ev, i, p))(index, xy)
-
-
-def init_state(policy: Policy, data: EvalDataset, index, seed_key) -> EvalState:
-    """Episodes `index` (B,) at their start poses (camera level), before any action."""
-    ev = data.episodes
-    xy, yaw = ev.start_xy[index], ev.start_yaw[index]
-    d0 = _distance(ev, index, xy)
-    stats = jax.vmap(metrics.EpisodeStats.start)(d0)
-    b = index.shape[0]
-    zeros = jnp.zeros((b,), jnp.float32)
-    return EvalState(index=index, key=jax.vmap(lambda i: jax.random.fold_in(seed_key, i))(index), xy=xy, yaw=yaw,
-                     pitch=zeros, distance=d0, stats=stats, done=jnp.zeros((b,), bool),
-                     result={m: zeros for m in METRICS}, carry=policy.init_carry(b),
-                     prev_action=jnp.zeros((b,), jnp.int32), first=jnp.ones((b,), bool))
-
-
-def step(policy: Policy, params, data: EvalDataset, s: EvalState, t, settings: EvalSettings, mjx_model,
-         success_distance):
-    """One action of every running episode at step t; ended episodes stay as they are.
-    success_distance: () m (an argument, not static, so the tasks share one program).
-    Returns (state, (xy (B, 2), yaw, pitch, action (B,)) after the step)."""
-    obs = _observe(data, s, settings)
-    keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(s.key)
-    action, carry = policy.act(params, obs, s.carry, keys)
-    action = jnp.where(s.done, STOP, action.astype(jnp.int32))
-    geoms = jax.tree.map(lambda a: a[data.episodes.house[s.index]], data.geoms)
-    pose = physics.AgentPose(xy=s.xy, yaw=s.yaw, pitch=s.pitch)
-    pose, collided = jax.vmap(lambda g, p, a: physics.move_agent(mjx_model, g, p, a, settings.agent))(
-        geoms, pose, action)
-    distance = _distance(data.episodes, s.index, pose.xy)
-    stats = jax.vmap(lambda st, a, b, c: st.update(a, b, c))(s.stats, s.xy, pose.xy, collided)
-    stop = action == STOP
-    nav = jax.vmap(lambda st, sp, d: metrics.navigation_metrics(st, sp, d, success_distance))(
-        stats, stop, distance)
-    done = stop | (stats.num_steps >= settings.max_steps)
-    new = s.replace(xy=pose.xy, yaw=pose.yaw, pitch=pose.pitch, distance=distance, stats=stats, done=done,
-                    result={m: nav[m] for m in METRICS}, carry=carry, prev_action=action,
-                    first=jnp.zeros_like(s.first))
-    kept = s.replace(first=jnp.zeros_like(s.first))
-    s = _where(s.done, kept, new)
-    return s, (s.xy, s.yaw, s.pitch, action)
+    env: nav_env.State
+    carry: Any
+    key: Any
 
 
 @functools.lru_cache(maxsize=16)
-def _compiled(policy: Policy, settings: EvalSettings, chunk: int):
-    """jit of init and of `chunk` steps (params, the dataset and the success radius are arguments,
-    so one program serves every checkpoint of a run and every task's dataset of the same shapes)."""
-    _, mjx_model = physics.make_template(physics.DEFAULT_SLOTS, settings.agent)
+def _compiled(policy: Policy, chunk: int, deterministic: bool):
+    """jit of the start of a batch of episodes and of `chunk` steps (params and the environment
+    are arguments, so one program serves every checkpoint of a run and every task's dataset of
+    the same shapes). Episodes that ended are frozen by the env; their later actions are STOP."""
 
-    def run(params, data, s, t0, success_distance):
-        def body(s, t):
-            return step(policy, params, data, s, t, settings, mjx_model, success_distance)
+    def init(env, index, seed_key) -> Rollout:
+        keys = jax.vmap(lambda i: jax.random.fold_in(seed_key, i))(index)
+        return Rollout(env.reset_batch(keys, env.source.episode(index)), policy.init_carry(index.shape[0]), keys)
+
+    def run(params, env, s: Rollout, t0):
+        def body(s: Rollout, t):
+            keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(s.key)
+            action, carry, _ = policy.act(params, s.env.obs, s.carry, keys, deterministic)
+            action = jnp.where(s.env.done > 0, STOP, action)
+            states = env.step_batch(s.env, action)
+            return Rollout(states, carry, s.key), (states.agent_xy, states.agent_yaw, states.camera_pitch, action)
         return jax.lax.scan(body, s, t0 + jnp.arange(chunk))
 
-    return jax.jit(functools.partial(init_state, policy)), jax.jit(run)
+    return jax.jit(init), jax.jit(run)
 
 
 class EvalResult(NamedTuple):
@@ -246,7 +147,7 @@ class EvalResult(NamedTuple):
 
 def check_dataset(policy_inputs, data: EvalDataset, settings: EvalSettings) -> None:
     """ValueError before compiling when an agent's inputs do not fit the dataset."""
-    if "goal_rgb" in policy_inputs and data.goal_rgb is None:
+    if "goal_rgb" in policy_inputs and data.source.goal_rgb is None:
         raise ValueError("this agent reads the goal image (goal_rgb): the dataset has no goal images "
                          "(text-goal tasks cannot serve a layout_only agent)")
     if settings.max_steps < 1:
@@ -254,22 +155,23 @@ def check_dataset(policy_inputs, data: EvalDataset, settings: EvalSettings) -> N
 
 
 def evaluate(policy_fn: Policy, params, dataset: EvalDataset, settings: EvalSettings, *, seed: int = 0,
-             num_envs: int | None = None, chunk_steps: int = 16, progress: bool = True,
-             on_batch: Callable | None = None, desc: str = "eval") -> EvalResult:
+             num_envs: int | None = None, chunk_steps: int = 16, deterministic: bool = False,
+             progress: bool = True, on_batch: Callable | None = None, desc: str = "eval") -> EvalResult:
     """Run every episode of `dataset` with `policy_fn` (module docstring); returns an EvalResult.
 
     Episodes run `num_envs` at a time (default: all in one batch; the last batch is padded with
     repeats of its last episode, dropped from the results), `chunk_steps` steps per jitted call
-    (a tqdm bar counts them; a batch stops once all its episodes ended). on_batch(indices (B,),
-    metrics {name: (B,)}) is called after each batch (e.g. to append results to a file).
+    (a tqdm bar counts them; a batch stops once all its episodes ended). deterministic: greedy
+    actions. on_batch(indices (B,), metrics {name: (B,)}) is called after each batch (e.g. to
+    append results to a file).
     """
     e = dataset.num_episodes
     b = min(num_envs or e, e)
     if b < 1:
         raise ValueError(f"num_envs = {num_envs}: must be >= 1")
     chunk = max(1, min(chunk_steps, settings.max_steps))
-    init, run = _compiled(policy_fn, settings._replace(success_distance=0.0), chunk)
-    radius = jnp.float32(settings.success_distance)
+    init, run = _compiled(policy_fn, chunk, deterministic)
+    env = eval_env(dataset, settings)
     seed_key = jax.random.key(seed)
     out = {m: np.zeros(e, np.float32) for m in METRICS}
     num_chunks = -(-settings.max_steps // chunk)
@@ -279,19 +181,19 @@ def evaluate(policy_fn: Policy, params, dataset: EvalDataset, settings: EvalSett
                     dynamic_ncols=True, leave=False)
     for idx in batches:
         padded = np.concatenate([idx, np.full(b - len(idx), idx[-1])]).astype(np.int32)
-        s = init(dataset, jnp.asarray(padded), seed_key)
-        parts = {"xy": [np.asarray(s.xy)[None]], "yaw": [np.asarray(s.yaw)[None]],
-                 "pitch": [np.asarray(s.pitch)[None]], "action": []}
+        s = init(env, jnp.asarray(padded), seed_key)
+        parts = {"xy": [np.asarray(s.env.agent_xy)[None]], "yaw": [np.asarray(s.env.agent_yaw)[None]],
+                 "pitch": [np.asarray(s.env.camera_pitch)[None]], "action": []}
         for c in range(num_chunks):
-            s, (xy, yaw, pitch, action) = run(params, dataset, s, jnp.int32(c * chunk), radius)
+            s, (xy, yaw, pitch, action) = run(params, env, s, jnp.int32(c * chunk))
             for k, v in zip(("xy", "yaw", "pitch", "action"), (xy, yaw, pitch, action)):
                 parts[k].append(np.asarray(v))
             bar.update(chunk)
-            if bool(np.all(np.asarray(s.done))):
+            if bool(np.all(np.asarray(s.env.done) > 0)):
                 bar.update((num_chunks - c - 1) * chunk)
                 break
         n = len(idx)
-        res = {m: np.asarray(s.result[m])[:n] for m in METRICS}
+        res = {m: np.asarray(s.env.metrics[m])[:n] for m in METRICS}
         for m in METRICS:
             out[m][idx] = res[m]
         for k in traj:
@@ -317,44 +219,16 @@ def _join_batches(traj: dict) -> dict:
 # Policies.
 
 
-def agent_policy(agent_cfg, clip_fn: Callable | None, deterministic: bool = False) -> Policy:
-    """A NavAgent (`psljax.networks`) as a Policy; params = (agent params, frozen CLIP image params
-    or None). Observations are prepared as in training (`psljax.ppo`) without augmentation; actions
-    are sampled from the policy's categorical (the reference code) or, deterministic, its argmax."""
-    from psljax import networks
-
-    agent = networks.NavAgent(agent_cfg)
-    inputs = agent_cfg.inputs
-
-    def act(params, obs, carry, keys):
-        agent_params, frozen = params
-        x = {"prev_action": obs["prev_action"][None], "first": obs["first"][None]}
-        for k in ("rgb", "goal_rgb"):
-            if k in inputs:
-                x[k] = (obs[k].astype(jnp.float32) / 255.0)[None]
-        if "goal" in inputs:
-            x["goal"] = obs["goal"][None]
-        if "z_s" in inputs:
-            x["z_s"] = clip_fn(frozen, obs["rgb"].astype(jnp.float32) / 255.0).astype(jnp.float32)[None]
-        carry, logits, _ = agent.apply(agent_params, x, carry)
-        logits = logits[0]
-        if deterministic:
-            return jnp.argmax(logits, -1).astype(jnp.int32), carry
-        return jax.vmap(jax.random.categorical)(keys, logits).astype(jnp.int32), carry
-
-    return Policy(agent.initial_carry, act)
-
-
 def _no_carry(b: int):
     return jnp.zeros((b,), jnp.float32)
 
 
-def _random_act(params, obs, carry, keys):
-    return jax.vmap(lambda k: jax.random.randint(k, (), 0, NUM_ACTIONS))(keys).astype(jnp.int32), carry
+def _random_act(params, obs, carry, keys, deterministic=False):
+    return jax.vmap(lambda k: jax.random.randint(k, (), 0, NUM_ACTIONS))(keys).astype(jnp.int32), carry, {}
 
 
-def _forward_act(params, obs, carry, keys):
-    return jnp.full(keys.shape, MOVE_FORWARD, jnp.int32), carry
+def _forward_act(params, obs, carry, keys, deterministic=False):
+    return jnp.full(keys.shape, MOVE_FORWARD, jnp.int32), carry, {}
 
 
 # Reference rows of the results table: uniform random actions, and MOVE_FORWARD only (never STOPs).
@@ -432,71 +306,6 @@ DEFAULT_EPISODES = 24     # episodes of a dataset generated for a run without on
 DEFAULT_VAL_HOUSES = 4    # held-out val houses it is generated from
 
 
-class RunAgent(NamedTuple):
-    """A run's trained agent at one checkpoint: config (ConfigDict), agent_cfg (networks.AgentConfig),
-    clip (CLIPBundle), params = (agent params, frozen CLIP image params or None), step (the
-    checkpoint's update number) and env_steps = step * num_envs * rollout_len."""
-
-    run_dir: str
-    config: Any
-    agent_cfg: Any
-    clip: Any
-    params: Any
-    step: int
-    env_steps: int
-
-    def policy(self, deterministic: bool = False) -> Policy:
-        """The agent as a Policy (`agent_policy`); one object per (architecture, CLIP model), so
-        the compiled rollout is shared by every checkpoint and dataset of that shape."""
-        return _run_policy(self.agent_cfg, self.clip.model_id, deterministic, self.clip)
-
-
-_POLICIES: dict = {}
-
-
-def _run_policy(agent_cfg, clip_id: str, deterministic: bool, clip) -> Policy:
-    from psljax.clip import encode_image
-    key = (agent_cfg, clip_id, deterministic)
-    if key not in _POLICIES:  # clip's params are an argument; its modules are fixed by clip_id
-        _POLICIES[key] = agent_policy(agent_cfg, lambda p, rgb: encode_image(clip, p, rgb), deterministic)
-    return _POLICIES[key]
-
-
-@functools.lru_cache(maxsize=4)
-def _load_vlm(name: str, pretrained, seed: int, dtype: str):
-    """config.clip's CLIP bundle, loaded once per process (psljax.experiment registers the offline models)."""
-    from psljax import experiment  # noqa: F401  (registers the offline CLIP models)
-    from psljax.clip import load_clip
-    return load_clip(name, pretrained, seed=seed, dtype=jnp.dtype(dtype))
-
-
-def run_config(run_dir: str):
-    """The ConfigDict of `run_dir/config.json`; FileNotFoundError naming the folder if missing."""
-    import json
-
-    from ml_collections import ConfigDict
-    path = f"{run_dir}/config.json"
-    try:
-        with open(path) as f:
-            return ConfigDict(json.load(f))
-    except FileNotFoundError:
-        raise FileNotFoundError(f"--run {run_dir}: no config.json (not a run directory made by train.py)") from None
-
-
-def checkpoint_steps(run_dir: str) -> list[int]:
-    """Saved checkpoint steps (updates) of a run, ascending; FileNotFoundError if the run has no
-    config.json or no checkpoint (nothing is created on disk)."""
-    import os
-
-    from psljax import checkpoint
-    run_config(run_dir)
-    folder = os.path.join(run_dir, "checkpoints")
-    steps = sorted(checkpoint.manager(run_dir, keep=1_000_000).all_steps()) if os.path.isdir(folder) else []
-    if not steps:
-        raise FileNotFoundError(f"{run_dir}: no checkpoint under {run_dir}/checkpoints")
-    return steps
-
-
 def best_file(run_dir: str, task: str, goal_mode: str) -> str:
     return f"{run_dir}/eval/best-{task}-{goal_mode}.json"
 
@@ -505,7 +314,7 @@ def resolve_checkpoint(run_dir: str, spec, task: str | None = None, goal_mode: s
     """'latest' (or None), 'best' (the sweep's pick for task and goal mode) or a step number."""
     import json
     import os
-    steps = checkpoint_steps(run_dir)
+    steps = policy_lib.checkpoint_steps(run_dir)
     if spec in (None, "latest"):
         return steps[-1]
     if spec == "best":
@@ -522,62 +331,6 @@ def resolve_checkpoint(run_dir: str, spec, task: str | None = None, goal_mode: s
     if step not in steps:
         raise ValueError(f"--checkpoint {step}: not among the run's checkpoints {steps}")
     return step
-
-
-def load_agent(run_dir: str, step: int, clip=None) -> RunAgent:
-    """Restore the agent params of checkpoint `step` (not the optimiser or env state).
-
-    The architecture is the checkpoint's own config; its params must have the shapes that
-    architecture initialises (ValueError naming the first parameter that differs, e.g. a checkpoint
-    written by another architecture), and the run's config.json must agree with it on the
-    architecture-binding fields. Nothing is compiled."""
-    import orbax.checkpoint as ocp
-    from ml_collections import ConfigDict
-
-    from psljax import checkpoint, networks
-    config = run_config(run_dir)
-    _, saved = checkpoint.read_meta(run_dir, step)
-    diffs = checkpoint.config_mismatch(saved, config.to_dict())
-    if diffs:
-        raise ValueError(f"{run_dir} checkpoint {step} was written by another architecture than config.json: "
-                         + "; ".join(diffs))
-    config = ConfigDict(saved)
-    acfg = networks.agent_config(config.agent)
-    c = config.clip
-    clip = clip if clip is not None else _load_vlm(c.name, c.pretrained, int(c.seed), str(c.dtype))
-    size = int(config.env.image_size)
-    d = int(clip.embed_dim)
-    obs = networks.dummy_obs(acfg, 1, (size, size), d, d)
-    agent = networks.NavAgent(acfg)
-    abstract = jax.eval_shape(agent.init, jax.random.key(0), obs, agent.initial_carry(1))
-    mngr = checkpoint.manager(run_dir, keep=1_000_000)
-    raw = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
-    stored = _child(_child(raw, "learner", run_dir, step), "params", run_dir, step)
-    params = _match(stored, abstract, "params", run_dir, step)
-    frozen = clip.params["image"] if "z_s" in acfg.inputs else None
-    env_steps = int(step) * int(config.ppo.num_envs) * int(config.ppo.rollout_len)
-    return RunAgent(run_dir, config, acfg, clip, (params, frozen), int(step), env_steps)
-
-
-def _child(tree, name, run_dir, step):
-    value = tree.get(name) if isinstance(tree, dict) else getattr(tree, name, None)
-    if value is None:
-        raise ValueError(f"{run_dir} checkpoint {step}: no '{name}' in the saved state (not a train.py checkpoint)")
-    return value
-
-
-def _match(stored, abstract, path: str, run_dir, step):
-    """`stored` (restored dicts) shaped like `abstract` (flax params), checking keys and shapes."""
-    if isinstance(abstract, dict):
-        if not isinstance(stored, dict) or set(stored) != set(abstract):
-            have = sorted(stored) if isinstance(stored, dict) else type(stored).__name__
-            raise ValueError(f"{run_dir} checkpoint {step}: {path} holds {have}, this architecture needs "
-                             f"{sorted(abstract)} (a checkpoint of another architecture)")
-        return {k: _match(stored[k], abstract[k], f"{path}/{k}", run_dir, step) for k in abstract}
-    if tuple(np.shape(stored)) != tuple(abstract.shape):
-        raise ValueError(f"{run_dir} checkpoint {step}: {path} has shape {tuple(np.shape(stored))}, this "
-                         f"architecture needs {tuple(abstract.shape)} (a checkpoint of another architecture)")
-    return jnp.asarray(stored, abstract.dtype)
 
 
 def default_episodes(run_dir: str, task: str, config) -> str:
@@ -606,7 +359,7 @@ def default_episodes(run_dir: str, task: str, config) -> str:
     return path
 
 
-def support_bank(run: RunAgent, cache_dir: str = ".cache"):
+def support_bank(run: RunPolicy, cache_dir: str = ".cache"):
     """The run's support bank: support_bank.npz in the checkpoint folder or the run folder when
     training saved one, else the bank of the run's goal-view store (the goal views training
     showed, `support_bank_from_store`, lambda 0.8)."""
@@ -627,7 +380,7 @@ def support_bank(run: RunAgent, cache_dir: str = ".cache"):
     return sb.support_bank_from_store(store, capacity=min(sb.DEFAULT_CAPACITY, views))
 
 
-def text_queries(run: RunAgent, task: str, eps: list[dict]) -> np.ndarray:
+def text_queries(run: RunPolicy, task: str, eps: list[dict]) -> np.ndarray:
     """(E, D) CLIP text queries z_T: ObjectNav prompts of the category, InstanceNav
     (intrinsic bindings + extrinsic) / 2 (`psljax.text_queries`)."""
     from psljax import text_queries as tq
@@ -640,7 +393,7 @@ def text_queries(run: RunAgent, task: str, eps: list[dict]) -> np.ndarray:
                                             ep["attribute_data"]["extrinsic_attributes"]) for ep in eps])
 
 
-def goal_embeddings(run: RunAgent, task: str, goal_mode: str, eps: list[dict], scenes: list[Scene],
+def goal_embeddings(run: RunPolicy, task: str, goal_mode: str, eps: list[dict], scenes: list[Scene],
                     ev: episodes_lib.EvalEpisodes, cache_dir: str = ".cache") -> np.ndarray:
     """(E, D) L2-normalised goal embeddings of the episodes (module docstring)."""
     from psljax import experiment
@@ -673,7 +426,7 @@ class Prepared(NamedTuple):
     settings: EvalSettings
 
 
-def prepare(run: RunAgent, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
+def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
             max_steps: int | None = None, cache_dir: str = ".cache") -> Prepared:
     """Load, validate and build a task's evaluation on a run (errors name the file / episode /
     field; nothing of the rollout is compiled)."""
@@ -706,9 +459,9 @@ def prepare(run: RunAgent, task: str, *, episodes_path: str | None = None, goal_
     if "goal_rgb" in run.agent_cfg.inputs:
         rgb = goal_images(scenes, ev, int(run.config.env.image_size))
         goal_rgb = np.round(rgb * 255).astype(np.uint8)
-    settings = EvalSettings(max_steps=int(max_steps or run.config.env.max_steps), success_distance=success_distance(task),
+    settings = EvalSettings(max_steps=int(max_steps or run.config.env.max_steps),
                             camera=experiment.camera_config(run.config))
-    data = build_dataset(scenes, ev, goal, goal_rgb)
+    data = build_dataset(scenes, ev, goal, success_distance(task), goal_rgb)
     check_dataset(run.agent_cfg.inputs, data, settings)
     cats = [ep["object_category"] for ep in eps] if kind != "imagenav" else None
     return Prepared(task, goal_mode, path, eps, scenes, data, cats, settings)
@@ -733,6 +486,7 @@ def _episode_rows(method: str, seed: int, prep: Prepared, idx, res: dict) -> lis
 
 
 def run_methods(prep: Prepared, methods: dict, *, seeds: int = 1, num_envs: int | None = None,
+                deterministic: bool = False,
                 jsonl_path: str | None = None, progress: bool = True) -> tuple[dict, dict]:
     """Evaluate methods {name: (Policy, params)} over `seeds` seeds (0 .. seeds-1) on prepared
     episodes. Per-episode rows are appended to `jsonl_path` after every batch (a crash keeps them).
@@ -752,6 +506,7 @@ def run_methods(prep: Prepared, methods: dict, *, seeds: int = 1, num_envs: int 
                         for row in _episode_rows(name, seed, prep, idx, res):
                             f.write(json.dumps(row) + "\n")
             r = evaluate(policy, params, prep.dataset, prep.settings, seed=seed, num_envs=num_envs,
+                         deterministic=deterministic,
                          progress=progress, on_batch=write, desc=f"{name} seed {seed}")
             results[(name, seed)] = r
             per_seed.append(summarize(r.metrics, prep.categories))
@@ -770,24 +525,24 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     import os
     goal_mode = check_task(task, goal_mode)
     step = resolve_checkpoint(run_dir, checkpoint, task, goal_mode)
-    run = load_agent(run_dir, step)
+    run = policy_lib.load_policy(run_dir, step)
     prep = prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
                    cache_dir=cache_dir)
     out_dir = os.path.join(run_dir, "eval")
     os.makedirs(out_dir, exist_ok=True)
     stem = os.path.join(out_dir, f"{task}-{goal_mode}")
     name = str(run.agent_cfg.kind)
-    methods = {name: (run.policy(deterministic), run.params)}
+    methods = {name: (run.policy, run.params)}
     if baselines:
         methods.update({k: (p, None) for k, p in BASELINES.items()})
-    summaries, results = run_methods(prep, methods, seeds=seeds, num_envs=num_envs,
+    summaries, results = run_methods(prep, methods, seeds=seeds, num_envs=num_envs, deterministic=deterministic,
                                      jsonl_path=stem + ".episodes.jsonl", progress=progress)
     per_episode = [row for (m, seed), r in results.items()
                    for row in _episode_rows(m, seed, prep, np.arange(prep.dataset.num_episodes), r.metrics)]
     report = {"task": task, "goal_mode": goal_mode, "run": run_dir, "checkpoint": step, "env_steps": run.env_steps,
               "episodes_file": prep.episodes_path, "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
               "deterministic": deterministic, "max_steps": prep.settings.max_steps,
-              "success_distance": prep.settings.success_distance, "units": "success, spl, soft_spl in percent; "
+              "success_distance": success_distance(task), "units": "success, spl, soft_spl in percent; "
               "distance_to_goal in m; num_steps in actions; each value mean and std over seeds",
               "methods": summaries, "episodes": per_episode}
     report["table"] = markdown_table(task, goal_mode, summaries)

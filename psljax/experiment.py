@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import nav_env
+from envs import episodes, nav_env
 from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.scene import generate_house, house_seeds
 import psljax.vlm  # noqa: F401  (registers the offline default VLM 'psljax/world-small' with load_clip)
@@ -134,11 +134,12 @@ def build(config, cache_dir: str = ".cache") -> Experiment:
     seeds = parse_houses(config.env.houses)
     clip = load_vlm(config)
     task = task_config(config)
-    houses = nav_env.build_houses([make_house(config, s) for s in seeds], int(config.env.num_goals),
-                                  seed=int(config.env.goal_seed), task=task)
-    store = goal_store(config, clip, houses.space, cache_dir)
-    env = nav_env.NavEnv(houses, store.goal_views(houses.space), reward_type=config.env.reward_type, task=task,
-                         agent=AgentConfig(), camera=camera_config(config), goal_rgb=bool(config.env.goal_rgb))
+    scenes = [make_house(config, s) for s in seeds]
+    space = episodes.build_episode_space(scenes, int(config.env.num_goals), int(config.env.goal_seed), task)
+    store = goal_store(config, clip, space, cache_dir)
+    env = nav_env.NavEnv(nav_env.build_houses(scenes), nav_env.ImageNavSampler(space, store.goal_views(space)),
+                         reward_type=config.env.reward_type, task=task, agent=AgentConfig(),
+                         camera=camera_config(config), goal_rgb=bool(config.env.goal_rgb))
     clip_fn = lambda params, rgb: encode_image(clip, params, rgb)  # noqa: E731
     return Experiment(env, clip, clip_fn, store, seeds)
 

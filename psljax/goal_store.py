@@ -37,6 +37,7 @@ import numpy as np
 
 from envs.config import GOAL_VIEW_HFOV_DEG, AgentConfig
 from envs.scene import GOAL_CATEGORIES
+from psljax import categorical
 
 NUM_YAWS = 12                         # 30 deg apart
 PRR_PITCHES_DEG = (0.0, -30.0, 30.0)  # pitch 0 plus the perspective-relaxation circles
@@ -61,8 +62,7 @@ def view_entropy(view_emb: jax.Array, text_emb: jax.Array, temperature: float = 
         raise ValueError(f"view_entropy: view dim {view_emb.shape[-1]} != text dim {text_emb.shape[1]}")
     v = _unit(view_emb)
     q = _unit(text_emb)
-    logp = jax.nn.log_softmax(temperature * (v @ q.T), axis=-1)
-    return -jnp.sum(jnp.exp(logp) * logp, axis=-1) / math.log(text_emb.shape[0])
+    return categorical.entropy(categorical.log_probs(temperature * (v @ q.T))) / math.log(text_emb.shape[0])
 
 
 def clip_temperature(clip) -> float:

@@ -38,8 +38,8 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from psljax import augment as augment_lib
-from psljax import networks
+from psljax import categorical, networks
+from psljax import policy as policy_lib
 
 
 
@@ -70,8 +70,8 @@ def ppo_loss(logits, value, action, old_logp, old_value, advantage, target, clip
     """Clipped PPO objective (module docstring); all inputs (..., ) per sample, logits (..., A).
 
     Returns (total loss, dict of policy_loss, value_loss, entropy, approx_kl, clip_frac)."""
-    logp_all = jax.nn.log_softmax(logits)
-    logp = jnp.take_along_axis(logp_all, action[..., None], axis=-1)[..., 0]
+    logp_all = categorical.log_probs(logits)
+    logp = categorical.log_prob(logp_all, action)
     log_ratio = logp - old_logp
     ratio = jnp.exp(log_ratio)
     policy_loss = -jnp.mean(jnp.minimum(ratio * advantage,
@@ -81,7 +81,7 @@ def ppo_loss(logits, value, action, old_logp, old_value, advantage, target, clip
         v_clip = old_value + jnp.clip(value - old_value, -clip_eps, clip_eps)
         v_err = jnp.maximum(v_err, (v_clip - target) ** 2)
     value_loss = 0.5 * jnp.mean(v_err)
-    entropy = jnp.mean(-jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1))
+    entropy = jnp.mean(categorical.entropy(logp_all))
     total = policy_loss + value_coef * value_loss - entropy_coef * entropy
     return total, {
         "policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
@@ -126,9 +126,7 @@ class Actors:
     """Per-env part (leading axis N, sharded over devices)."""
 
     env_state: Any
-    carry: Any               # recurrent state before the current obs
-    prev_action: jax.Array   # (N,) int32
-    first: jax.Array         # (N,) bool: the current obs starts an episode
+    carry: policy_lib.PolicyCarry  # before the current obs: recurrent state, previous action, episode start
     ep_return: jax.Array     # (N,) float32 return of the current episode so far
 
 
@@ -152,7 +150,7 @@ class Transition(NamedTuple):
 
 
 class Trainer(NamedTuple):
-    agent: networks.NavAgent
+    policy: policy_lib.Policy
     init: Callable           # jitted (key, frozen) -> Runner
     update_chunk: Callable   # jitted (Runner, frozen) -> (Runner, metrics (K,))
     train: Callable          # pure (key, frozen) -> (Runner, metrics (num_updates,))
@@ -224,18 +222,16 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         raise ValueError(f"num_shards = {num_shards} with ppo.num_minibatches = {p.num_minibatches} "
                          f"does not divide ppo.num_envs = {n}")
     acfg = networks.agent_config(config.agent)
-    if "z_s" in acfg.inputs and clip_fn is None:
-        raise ValueError(f"agent.kind = {acfg.kind!r} reads the CLIP observation embedding z_s: "
-                         "make_train needs clip_fn")
-    agent = networks.NavAgent(acfg)
+    aug = config.augment
+    policy = policy_lib.make_policy(acfg, clip_fn, augment=aug if aug.enabled else None)
+    agent = policy.agent
     tx = make_optimizer(p)
     steps_per_update = n * p.rollout_len
     num_updates = max(1, int(config.total_steps) // steps_per_update)
-    aug = config.augment
 
     # One env state's shapes, traced without compiling, to check the observation contract.
     state_shape = jax.eval_shape(env.reset, jax.random.key(0))
-    env_keys = tuple(k for k in ("rgb", "goal", "goal_rgb") if k in acfg.inputs)  # stored per step
+    env_keys = policy_lib.env_inputs(acfg)
     missing = sorted((set(env_keys) | ({"rgb"} if "z_s" in acfg.inputs else set())) - set(state_shape.obs))
     if missing:
         raise ValueError(f"agent.kind = {acfg.kind!r} needs observation keys {missing}; the env "
@@ -258,53 +254,25 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         step_batch, reset_batch = (jax.shard_map(f, mesh=mesh, in_specs=P("data"), out_specs=P("data"),
                                                  check_vma=False) for f in (step_batch, reset_batch))
 
-    def to_float(frames):
-        return frames.astype(jnp.float32) / 255.0 if frames.dtype == jnp.uint8 else frames.astype(jnp.float32)
-
-    def observe(frozen, env_obs, prev_action, first):
-        """What a Transition stores of one step: (N, ...) arrays."""
-        obs = {k: env_obs[k] for k in env_keys}
-        obs.update(prev_action=prev_action, first=first)
-        if "z_s" in acfg.inputs:
-            obs["z_s"] = jax.lax.stop_gradient(clip_fn(frozen, to_float(env_obs["rgb"]))).astype(jnp.float32)
-        return obs
-
-    def agent_inputs(obs, aug_key):
-        """Stored obs (T, N, ...) and augmentation key data (T, N, 2) -> NavAgent inputs."""
-        x = {"prev_action": obs["prev_action"], "first": obs["first"]}
-        x.update({k: obs[k] for k in ("z_s", "goal") if k in acfg.inputs})
-        for k in ("rgb", "goal_rgb"):
-            if k in acfg.inputs:
-                x[k] = to_float(obs[k])
-        if "rgb" in acfg.inputs and aug.enabled:
-            x["rgb"] = augment_lib.augment(jax.random.wrap_key_data(aug_key), x["rgb"], aug.jitter, aug.pad)
-        return x
-
-    def act(params, frozen, actors: Actors, key):
-        """Policy on the current obs: (stored obs, key data, new carry, logits (N, A), value (N,))."""
-        obs = observe(frozen, actors.env_state.obs, actors.prev_action, actors.first)
-        aug_key = jax.random.key_data(jax.random.split(key, n))
-        carry, logits, value = agent.apply(params, agent_inputs(jax.tree.map(lambda a: a[None], obs),
-                                                                aug_key[None]), actors.carry)
-        return obs, aug_key, carry, logits[0], value[0]
+    def act(params, frozen, actors: Actors, key, aug_key):
+        """The policy on the current obs: (action (N,), carry, extras) (`policy_lib.make_policy`)."""
+        return policy.act((params, frozen), actors.env_state.obs, actors.carry, key, aug_key=aug_key)
 
     def init(key, frozen) -> Runner:
         k_env, k_par, k_run = jax.random.split(key, 3)
-        actors = Actors(reset_batch(jax.random.split(k_env, n)), agent.initial_carry(n),
-                        jnp.zeros((n,), jnp.int32), jnp.ones((n,), bool), jnp.zeros((n,), jnp.float32))
-        obs = observe(frozen, actors.env_state.obs, actors.prev_action, actors.first)
-        inputs = agent_inputs(jax.tree.map(lambda a: a[None], obs),
-                              jax.random.key_data(jax.random.split(k_par, n))[None])
-        params = networks.init_params(agent, k_par, inputs, actors.carry)
+        actors = Actors(reset_batch(jax.random.split(k_env, n)), policy.init_carry(n), jnp.zeros((n,), jnp.float32))
+        obs = policy.prepare(frozen, actors.env_state.obs, actors.carry)
+        inputs = policy.inputs(jax.tree.map(lambda a: a[None], obs),
+                               jax.random.key_data(jax.random.split(k_par, n))[None])
+        params = networks.init_params(agent, k_par, inputs, actors.carry.core)
         learner = Learner(params, tx.init(params), k_run, jnp.zeros((), jnp.int32))
         return Runner(learner, actors)
 
     def rollout(params, frozen, actors: Actors, key):
         def step(a: Actors, k):
             k_aug, k_act = jax.random.split(k)
-            obs, aug_key, carry, logits, value = act(params, frozen, a, k_aug)
-            action = jax.random.categorical(k_act, logits).astype(jnp.int32)
-            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+            aug_key = jax.random.key_data(jax.random.split(k_aug, n))
+            action, carry, extras = act(params, frozen, a, k_act, aug_key)
             s = step_batch(a.env_state, action)
             done = s.done > 0
             trunc = jnp.logical_and(done, s.info["truncation"] > 0)
@@ -312,15 +280,16 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
             stats = {"episode/count": done.astype(jnp.float32), "episode/return": jnp.where(done, ep_return, 0.0)}
             stats.update({f"episode/{m}": jnp.where(done, s.metrics[m], 0.0) for m in final_metrics})
             stats.update({f"step/{m}": s.metrics[m] / steps_per_update for m in step_metrics})
-            tr = Transition(obs, aug_key, action, logp, value, s.reward.astype(jnp.float32), done, trunc)
-            nxt = Actors(s, carry, action, done, jnp.where(done, 0.0, ep_return))
+            tr = Transition(extras["obs"], aug_key, action, extras["log_prob"], extras["value"],
+                            s.reward.astype(jnp.float32), done, trunc)
+            nxt = Actors(s, carry.replace(first=done), jnp.where(done, 0.0, ep_return))
             return nxt, (tr, jax.tree.map(jnp.sum, stats))
 
         last, (traj, stats) = jax.lax.scan(step, actors, jax.random.split(key, p.rollout_len))
         return last, traj, jax.tree.map(jnp.sum, stats)
 
     def loss_fn(params, carry0, mb: Transition, adv, target):
-        _, logits, value = agent.apply(params, agent_inputs(mb.obs, mb.aug_key), carry0)
+        _, logits, value = agent.apply(params, policy.inputs(mb.obs, mb.aug_key), carry0)
         return ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, p.clip_eps,
                         p.value_coef, p.entropy_coef, p.clip_value_loss)
 
@@ -330,7 +299,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         """Rollout and GAE: (actors after, Transition (T, N), advantages, returns, episode stats)."""
         k_roll, k_last = jax.random.split(key)
         actors, traj, stats = rollout(params, frozen, actors, k_roll)
-        last_value = act(params, frozen, actors, k_last)[4]
+        last_value = act(params, frozen, actors, k_last, jax.random.key_data(jax.random.split(k_last, n)))[2]["value"]
         # NavEnv keeps no terminal observation: a truncated step bootstraps from its own V(s_t).
         adv, target = gae(traj.reward, traj.value, traj.done, traj.truncation, traj.value, last_value,
                           p.gamma, p.gae_lambda)
@@ -341,7 +310,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     def update(runner: Runner, frozen):
         lr: Learner = runner.learner
         key, k_collect, k_epochs = jax.random.split(lr.key, 3)
-        carry0 = runner.actors.carry
+        carry0 = runner.actors.carry.core
         actors, traj, adv, target, stats = collect(lr.params, frozen, runner.actors, k_collect)
 
         def epoch(c, k):
@@ -378,5 +347,5 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     update_chunk = jax.jit(chunk, in_shardings=(runner_sharding, replicated),
                            out_shardings=(runner_sharding, replicated), donate_argnums=0)
     init_jit = jax.jit(init, out_shardings=runner_sharding)
-    return Trainer(agent, init_jit, update_chunk, train, collect, loss_fn, steps_per_update, num_updates,
+    return Trainer(policy, init_jit, update_chunk, train, collect, loss_fn, steps_per_update, num_updates,
                    runner_sharding)

@@ -18,6 +18,7 @@ import json
 import os
 
 from psljax import evaluate as ev
+from psljax import policy as policy_lib
 
 
 def best_row(rows: list[dict]) -> dict:
@@ -52,18 +53,18 @@ def sweep(run_dir: str, task: str, *, episodes_path: str | None = None, goal_mod
     """Evaluate every checkpoint of `run_dir` on `task` (module docstring); returns
     {rows, best, csv, png, best_file, table}."""
     goal_mode = ev.check_task(task, goal_mode)
-    steps = ev.checkpoint_steps(run_dir)
-    first = ev.load_agent(run_dir, steps[0])
+    steps = policy_lib.checkpoint_steps(run_dir)
+    first = policy_lib.load_policy(run_dir, steps[0])
     prep = ev.prepare(first, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
                       cache_dir=cache_dir)
-    policy = first.policy(deterministic)
     out_dir = os.path.join(run_dir, "eval")
     os.makedirs(out_dir, exist_ok=True)
     stem = os.path.join(out_dir, f"sweep-{task}-{goal_mode}")
     rows = []
     for step in steps:
-        run = first if step == steps[0] else ev.load_agent(run_dir, step, clip=first.clip)
-        summary, _ = ev.run_methods(prep, {"agent": (policy, run.params)}, seeds=seeds, num_envs=num_envs,
+        run = first if step == steps[0] else policy_lib.load_policy(run_dir, step, clip=first.clip)
+        summary, _ = ev.run_methods(prep, {"agent": (run.policy, run.params)}, seeds=seeds, num_envs=num_envs,
+                                    deterministic=deterministic,
                                     jsonl_path=f"{stem}-{step}.episodes.jsonl", progress=progress)
         o = summary["agent"]["overall"]
         rows.append({"step": step, "env_steps": run.env_steps,

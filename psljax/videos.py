@@ -12,6 +12,7 @@ import numpy as np
 
 from envs import geodesic, render
 from envs.episodes import goal_points
+from psljax.tasks import TASKS
 
 FPS = 4
 FRAME_PX = (768, 256)  # width, height of a video frame (multiples of 16 for H.264)
@@ -22,9 +23,9 @@ def agent_views(prep, trajectory: dict, e: int, steps: int) -> np.ndarray:
     """The agent's RGB frames (steps + 1, H, W, 3) uint8 at its recorded poses."""
     cam, agent = prep.settings.camera, prep.settings.agent
     xy = trajectory["xy"][:, e]  # every recorded pose: one render shape for all episodes
-    house = np.full(len(xy), int(prep.dataset.episodes.house[e]), np.int32)
+    house = np.full(len(xy), int(prep.dataset.source.episodes.house[e]), np.int32)
     position = np.concatenate([xy, np.full((len(xy), 1), agent.camera_height, np.float32)], -1)
-    rgb, _ = render.render_batch(prep.dataset.packed, house, position, trajectory["yaw"][:, e],
+    rgb, _ = render.render_batch(prep.dataset.houses.packed, house, position, trajectory["yaw"][:, e],
                                  trajectory["pitch"][:, e], height=cam.height, width=cam.width,
                                  hfov_deg=cam.hfov_deg, max_depth=cam.max_depth)
     return np.round(np.clip(np.asarray(rgb[:steps + 1]), 0, 1) * 255).astype(np.uint8)
@@ -32,14 +33,13 @@ def agent_views(prep, trajectory: dict, e: int, steps: int) -> np.ndarray:
 
 def goal_panel(prep, e: int):
     """What the agent was asked for: an image (H, W, 3) in [0, 1] or a text (str)."""
-    from psljax.evaluate import TASKS
     ep = prep.episodes[e]
     if TASKS[prep.task][1] == "text":
         if "attribute_data" in ep:
             a = ep["attribute_data"]
             return f"{a['intrinsic_attributes']}\n{a['extrinsic_attributes']}"
         return f"Find a {ep['object_category'].replace('_', ' ')}"
-    ev = prep.dataset.episodes
+    ev = prep.dataset.source.episodes
     scene = prep.scenes[int(ev.house[e])]
     rgb, _ = render.render(scene, np.asarray(ev.camera_position[e]),
                            float(ev.camera_yaw[e]), float(ev.camera_pitch[e]), height=128, width=128,
@@ -62,7 +62,7 @@ def episode_frames(prep, trajectory: dict, metrics: dict, e: int) -> list[np.nda
     steps = int(metrics["num_steps"][e])
     views = agent_views(prep, trajectory, e, steps)
     ep = prep.episodes[e]
-    scene = prep.scenes[int(prep.dataset.episodes.house[e])]
+    scene = prep.scenes[int(prep.dataset.source.episodes.house[e])]
     grid = geodesic.occupancy_grid(scene, inflate=0.02)  # > 0: a cell inside a wall counts as blocked
     free = np.asarray(grid.free)
     h, w = free.shape

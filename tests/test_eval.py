@@ -23,6 +23,7 @@ from envs.physics import MOVE_FORWARD, STOP
 from envs.scene import generate_house, house_seeds
 from psljax import checkpoint, experiment, networks
 from psljax import evaluate as ev
+from psljax import policy as policy_lib
 from psljax import support_bank as sb
 
 MAX_STEPS = 8
@@ -44,7 +45,8 @@ def data_dir(tmp_path_factory):
 
 
 def save_run(path, config, seeds=(1, 2)):
-    """A run dir: config.json and checkpoints `seeds` (update numbers) of freshly initialised params."""
+    """A run dir: config.json and checkpoints `seeds` (update numbers) of freshly initialised params
+    beside an env-state array (train.py's checkpoints hold every env's state too)."""
     clip = experiment.load_vlm(config)
     acfg = networks.agent_config(config.agent)
     agent = networks.NavAgent(acfg)
@@ -53,7 +55,8 @@ def save_run(path, config, seeds=(1, 2)):
     mngr = checkpoint.manager(str(path), keep=10)
     for step in seeds:
         params = agent.init(jax.random.key(step), obs, agent.initial_carry(1))
-        checkpoint.save(mngr, step, {"learner": {"params": params}}, config.to_json())
+        actors = {"env_state": {"agent_xy": jnp.zeros((config.ppo.num_envs, 2))}}
+        checkpoint.save(mngr, step, {"learner": {"params": params}, "actors": actors}, config.to_json())
     (path / "config.json").write_text(config.to_json(indent=1))
     return clip
 
@@ -70,7 +73,7 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def agent(run_dir):
-    return ev.load_agent(run_dir, 2)
+    return policy_lib.load_policy(run_dir, 2)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +86,8 @@ def objectnav(agent, data_dir):
 def reference_episode(policy, params, prep, e, seed):
     """Habitat's episode loop for episode e alone (module docstring). Returns (metrics, actions)."""
     ep, data, settings = prep.episodes[e], prep.dataset, prep.settings
-    scene = prep.scenes[int(data.episodes.house[e])]
+    episodes_e = data.source.episodes
+    scene = prep.scenes[int(episodes_e.house[e])]
     agent, cam = settings.agent, settings.camera
     grid = geodesic.occupancy_grid(scene, inflate=agent.radius, agent_height=agent.height)
     field = geodesic.device_field(geodesic.distance_field(grid, episodes.goal_points(ep)), grid.cell, np.float32)
@@ -93,12 +97,12 @@ def reference_episode(policy, params, prep, e, seed):
         iy, ix = np.clip(geodesic.world_to_cell_np(grid, xy), 0, np.array(field.shape) - 1)
         return float(field[iy, ix])
 
-    packed = jax.tree.map(lambda x: x[int(data.episodes.house[e])], data.packed)
+    packed = jax.tree.map(lambda x: x[int(episodes_e.house[e])], data.houses.packed)
     _, model = physics.make_template(physics.DEFAULT_SLOTS, agent)
-    geoms = jax.tree.map(lambda a: jnp.asarray(a)[int(data.episodes.house[e])], data.geoms)
+    geoms = jax.tree.map(lambda a: jnp.asarray(a)[int(episodes_e.house[e])], data.houses.geoms)
     move = jax.jit(lambda pose, a: physics.move_agent(model, geoms, pose, a, agent))
-    xy, yaw, pitch = np.asarray(data.episodes.start_xy[e]), float(data.episodes.start_yaw[e]), 0.0
-    carry, prev, first = policy.init_carry(1), 0, True
+    xy, yaw, pitch = np.asarray(episodes_e.start_xy[e]), float(episodes_e.start_yaw[e]), 0.0
+    carry = policy.init_carry(1)
     d0 = dist(xy)
     path_length, actions = 0.0, []
     key = jax.random.fold_in(jax.random.key(seed), e)
@@ -106,19 +110,19 @@ def reference_episode(policy, params, prep, e, seed):
         rgb, depth = render.render(packed, np.array([*xy, agent.camera_height], np.float32), yaw, pitch,
                                    height=cam.height, width=cam.width, hfov_deg=cam.hfov_deg)
         obs = {"rgb": jnp.round(jnp.clip(rgb, 0, 1) * 255).astype(jnp.uint8)[None], "depth": depth[None, ..., None],
-               "goal": data.goal[e][None], "prev_action": jnp.array([prev], jnp.int32), "first": jnp.array([first])}
-        action, carry = policy.act(params, obs, carry, jax.random.fold_in(key, t)[None])
+               "goal": data.source.goal[e][None]}
+        action, carry, _ = policy.act(params, obs, carry, jax.random.fold_in(key, t)[None])
         action = int(action[0])
         actions.append(action)
         pose, _ = move(physics.AgentPose(xy=jnp.asarray(xy), yaw=jnp.float32(yaw), pitch=jnp.float32(pitch)),
                        jnp.int32(action))
         new_xy = np.asarray(pose.xy)
         path_length += float(np.linalg.norm(new_xy - xy))
-        xy, yaw, pitch, prev, first = new_xy, float(pose.yaw), float(pose.pitch), action, False
+        xy, yaw, pitch = new_xy, float(pose.yaw), float(pose.pitch)
         if action == STOP:
             break
     d = dist(xy)
-    success = float(actions[-1] == STOP and d < settings.success_distance)
+    success = float(actions[-1] == STOP and d < ev.success_distance(prep.task))
     eff = d0 / max(path_length, d0) if max(path_length, d0) > 0 else 1.0
     progress = 1.0 - d / d0 if d0 > 0 else 1.0
     return {"success": success, "spl": success * eff, "soft_spl": max(0.0, progress) * eff,
@@ -128,7 +132,7 @@ def reference_episode(policy, params, prep, e, seed):
 def test_batch_evaluator_matches_one_episode_loop(agent, objectnav):
     """4 episodes in batches of 3 (the last padded) == each episode alone, same seed: identical
     actions, the same metrics (habitat formulas evaluated here in NumPy)."""
-    policy = agent.policy()
+    policy = agent.policy
     result = ev.evaluate(policy, agent.params, objectnav.dataset, objectnav.settings, seed=3, num_envs=NUM_ENVS,
                          progress=False)
     for e in range(objectnav.dataset.num_episodes):
@@ -145,8 +149,8 @@ def scripted(actions):
     """A Policy that plays `actions` (T,) then STOP, ignoring observations (step count in the carry)."""
     table = jnp.asarray(list(actions) + [STOP], jnp.int32)
 
-    def act(params, obs, carry, keys):
-        return table[jnp.minimum(carry, len(table) - 1)], carry + 1
+    def act(params, obs, carry, keys, deterministic=False):
+        return table[jnp.minimum(carry, len(table) - 1)], carry + 1, {}
     return ev.Policy(lambda b: jnp.zeros((b,), jnp.int32), act)
 
 
@@ -161,8 +165,9 @@ def test_metrics_of_hand_made_trajectories(objectnav):
     steps = np.linalg.norm(np.diff(xy[:len(plan) + 1], axis=0), axis=-1)
     assert np.all(np.isclose(steps, 0) | np.isclose(steps, 0.25, atol=1e-5))
     np.testing.assert_array_equal(r.metrics["num_steps"], len(plan) + 1)
-    d0 = np.asarray(jax.vmap(lambda i, p: episodes.eval_distance(objectnav.dataset.episodes, i, p))(
-        jnp.arange(4), objectnav.dataset.episodes.start_xy))
+    ev_episodes = objectnav.dataset.source.episodes
+    d0 = np.asarray(jax.vmap(lambda i, p: episodes.eval_distance(ev_episodes, i, p))(
+        jnp.arange(4), ev_episodes.start_xy))
     d = r.metrics["distance_to_goal"]
     eff = d0 / np.maximum(moved, d0)
     np.testing.assert_allclose(r.metrics["soft_spl"], np.maximum(0, 1 - d / d0) * eff, atol=1e-5)
@@ -234,7 +239,7 @@ def test_goal_modes_give_their_embeddings(agent, data_dir, objectnav):
     want = {"text": qn, "sei": sei / np.linalg.norm(sei, axis=-1, keepdims=True),
             "nearest": bn[np.argmax(logits, -1)]}
     for mode, z in want.items():
-        got = ev.goal_embeddings(agent, "objectnav", mode, eps, objectnav.scenes, objectnav.dataset.episodes)
+        got = ev.goal_embeddings(agent, "objectnav", mode, eps, objectnav.scenes, objectnav.dataset.source.episodes)
         np.testing.assert_allclose(got, z, atol=2e-4, err_msg=mode)
 
 
@@ -259,13 +264,34 @@ def test_videos_and_sweep_files_are_valid(run_dir, data_dir):
     assert ev.resolve_checkpoint(run_dir, "best", "objectnav", "sei") == best["step"] == out["best"]["step"]
 
 
+def test_policy_loads_with_damaged_env_state(tmp_path, run_dir, agent):
+    """load_policy reads the learner params only: a checkpoint whose env-state arrays can no longer
+    be read (their tree metadata broken; a whole-state restore fails) still gives the same policy."""
+    import orbax.checkpoint as ocp
+    damaged = tmp_path / "damaged"
+    shutil.copytree(run_dir, damaged, ignore=shutil.ignore_patterns("eval"))
+    path = damaged / "checkpoints" / "2" / "state" / "_METADATA"
+    meta = json.load(open(path))
+    broken = [k for k in meta["tree_metadata"] if "actors" in k]
+    assert broken
+    for k in broken:
+        meta["tree_metadata"][k]["value_metadata"]["value_type"] = "damaged"
+    json.dump(meta, open(path, "w"))
+    with pytest.raises(ValueError, match="damaged"):
+        checkpoint.manager(str(damaged), keep=10).restore(2, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    loaded = policy_lib.load_policy(str(damaged), "latest", clip=agent.clip)
+    assert loaded.step == 2 and loaded.policy is agent.policy
+    for a, b in zip(jax.tree.leaves(loaded.params), jax.tree.leaves(agent.params)):
+        np.testing.assert_array_equal(a, b)
+
+
 # ------------------------------------------------------------------ bad input, before compilation
 def test_bad_runs_fail_clearly(tmp_path, run_dir):
     (tmp_path / "config.json").write_text(get_config().to_json())
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         ev.resolve_checkpoint(str(tmp_path), "latest")
     with pytest.raises(FileNotFoundError, match="no config.json"):
-        ev.run_config(str(tmp_path / "nothing"))
+        policy_lib.run_config(str(tmp_path / "nothing"))
     with pytest.raises(ValueError, match=r"not among the run's checkpoints \[1, 2\]"):
         ev.resolve_checkpoint(run_dir, "7")
     with pytest.raises(FileNotFoundError, match="run the sweep first"):
@@ -277,7 +303,7 @@ def test_bad_runs_fail_clearly(tmp_path, run_dir):
     config.agent.core_hidden = 32
     (other / "config.json").write_text(config.to_json())
     with pytest.raises(ValueError, match=r"another architecture.*agent.core_hidden: 64 \(checkpoint\) vs 32"):
-        ev.load_agent(str(other), 2)
+        policy_lib.load_policy(str(other), 2)
 
     small = tmp_path / "small"
     save_run(small, config, seeds=(1,))  # params of a 32-unit core ...
@@ -287,7 +313,7 @@ def test_bad_runs_fail_clearly(tmp_path, run_dir):
     saved["config"]["agent"]["core_hidden"] = 64
     json.dump(saved, open(meta, "w"))
     with pytest.raises(ValueError, match=r"checkpoint 1: params/params/actor/kernel has shape \(32, 6\), this architecture needs \(64, 6\)"):
-        ev.load_agent(str(small), 1)
+        policy_lib.load_policy(str(small), 1)
 
 
 def test_bad_tasks_and_datasets_fail_clearly(tmp_path, agent, data_dir):

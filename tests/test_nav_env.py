@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import geodesic
+from envs import episodes, geodesic
 from envs.config import CameraConfig, TaskConfig
-from envs.nav_env import (LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, GoalViews, NavEnv, build_houses,
-                          random_goal_views)
+from envs.nav_env import (LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, DatasetEpisodes, FreezeDone, GoalViews,
+                          ImageNavSampler, NavEnv, build_houses, random_goal_views)
 from envs.scene import generate_house, house_seeds
 
 N, SIZE, MAX_STEPS, GOALS, VIEWS, DIM = 8, 32, 10, 4, 3, 16
@@ -24,19 +24,20 @@ TASK = TaskConfig(max_steps=MAX_STEPS)
 @pytest.fixture(scope="module")
 def world():
     scenes = [generate_house(s, num_rooms=2) for s in house_seeds("train", 2)]
-    houses = build_houses(scenes, GOALS)
-    gv = random_goal_views(houses, VIEWS, DIM, seed=1)
+    houses = build_houses(scenes)
+    space = episodes.build_episode_space(scenes, GOALS)
+    gv = random_goal_views(space, VIEWS, DIM, seed=1)
     # Views at three pitches; the last view of house 1's goals is padding (never sampled).
     pitch = np.broadcast_to(np.radians([0.0, 30.0, -30.0]).astype(np.float32), gv.pitch.shape).copy()
     valid = np.ones(gv.valid.shape, bool)
     valid[1, :, -1] = False
     gv = gv.replace(pitch=pitch, valid=valid)
-    env = NavEnv(houses, gv, reward_type="psl", task=TASK, camera=CameraConfig(height=SIZE, width=SIZE),
-                 render_options=dict(method="brute"))
+    env = NavEnv(houses, ImageNavSampler(space, gv), reward_type="psl", task=TASK,
+                 camera=CameraConfig(height=SIZE, width=SIZE), render_options=dict(method="brute"))
     grids = [geodesic.occupancy_grid(s) for s in scenes]
     # The env is a jit argument (its arrays are program inputs), or closed over (constants).
     reset, step = jax.jit(NavEnv.reset_batch), jax.jit(NavEnv.step_batch)
-    return dict(env=env, scenes=scenes, grids=grids, gv=gv, reset=lambda keys: reset(env, keys),
+    return dict(env=env, space=space, scenes=scenes, grids=grids, gv=gv, reset=lambda keys: reset(env, keys),
                 step=lambda s, a: step(env, s, a), vreset=jax.jit(jax.vmap(env.reset)))
 
 
@@ -51,7 +52,7 @@ def _host_distance(world, state):
     for i in range(N):
         h, g = int(state.episode.house[i]), int(state.episode.goal[i])
         grid = world["grids"][h]
-        field = geodesic.distance_field(grid, np.asarray(world["env"].houses.space.goal_xy[h, g]))
+        field = geodesic.distance_field(grid, np.asarray(world["space"].goal_xy[h, g]))
         iy, ix = geodesic.world_to_cell_np(grid, np.asarray(state.agent_xy[i]))
         out.append(field[iy, ix])
     return np.array(out)
@@ -189,7 +190,7 @@ def test_stop_terminates_and_scores_success(world, start):
 
 def test_reward_type_reaches_the_angle(world, start):
     env = world["env"]
-    zson = NavEnv(env.houses, world["gv"], reward_type="zson", task=TASK, camera=env.camera)
+    zson = NavEnv(env.houses, env.source, reward_type="zson", task=TASK, camera=env.camera)
     ep = jax.tree.map(lambda x: x[0], start.episode).replace(goal_yaw=0.4, goal_pitch=math.radians(-30.0))
     assert float(env._angle(0.4, 0.0, ep)) == pytest.approx(0.0, abs=1e-6)
     assert float(zson._angle(0.4, 0.0, ep)) == pytest.approx(math.radians(30.0), abs=1e-5)
@@ -197,17 +198,17 @@ def test_reward_type_reaches_the_angle(world, start):
 
 def test_bad_inputs_name_the_field(world):
     env = world["env"]
-    gv = world["gv"]
+    gv, space = world["gv"], world["space"]
     with pytest.raises(ValueError, match="reward_type"):
-        NavEnv(env.houses, gv, reward_type="exact")
+        NavEnv(env.houses, env.source, reward_type="exact")
     with pytest.raises(ValueError, match="goal_views.embedding"):
-        NavEnv(env.houses, gv.replace(embedding=gv.embedding[:, :2]))
+        NavEnv(env.houses, ImageNavSampler(space, gv.replace(embedding=gv.embedding[:, :2])))
     with pytest.raises(ValueError, match="goal_views.pitch"):
-        NavEnv(env.houses, gv.replace(pitch=gv.pitch[..., :1]))
+        NavEnv(env.houses, ImageNavSampler(space, gv.replace(pitch=gv.pitch[..., :1])))
     valid = np.array(gv.valid)
     valid[1, 2] = False
     with pytest.raises(ValueError, match="house 1 goal 2"):
-        NavEnv(env.houses, gv.replace(valid=valid))
+        NavEnv(env.houses, ImageNavSampler(space, gv.replace(valid=valid)))
     assert isinstance(gv, GoalViews)
 
 
@@ -216,10 +217,61 @@ def test_goal_rgb_flag_and_brax_wrapper_shapes(world):
     from brax.envs.wrappers.training import VmapWrapper
 
     env = world["env"]
-    with_goal = NavEnv(env.houses, world["gv"], task=TASK, camera=env.camera, goal_rgb=True)
+    with_goal = NavEnv(env.houses, env.source, task=TASK, camera=env.camera, goal_rgb=True)
     s = jax.eval_shape(with_goal.reset, jax.random.key(0))
     assert s.obs["goal_rgb"].shape == (SIZE, SIZE, 3) and s.obs["goal_rgb"].dtype == jnp.uint8
     assert {k: v.shape for k, v in s.obs.items()} == with_goal.observation_size
     batched = jax.eval_shape(VmapWrapper(env, batch_size=N).reset, jax.random.key(0))
     assert batched.obs["rgb"].shape == (N, SIZE, SIZE, 3) and batched.done.shape == (N,)
     assert env.action_size == 6
+
+
+def _as_dataset(world, state) -> DatasetEpisodes:
+    """The episodes the training sampler drew in `state`, as a fixed dataset: the same houses,
+    starts, goal distance fields, goal embeddings and goal views, the task's success radius."""
+    ep, space = state.episode, world["env"].source.space
+    ev = episodes.EvalEpisodes(
+        house=ep.house, start_xy=state.agent_xy, start_yaw=state.agent_yaw, geodesic=ep.distance,
+        field_idx=jnp.arange(N), goal_field=space.goal_field[ep.house, ep.goal], origin=space.origin,
+        goal_xy=ep.goal_xy, camera_position=jnp.zeros((N, 3)), camera_yaw=ep.goal_yaw, camera_pitch=ep.goal_pitch,
+        camera_hfov_deg=jnp.full((N,), 90.0), cell=space.cell)
+    return DatasetEpisodes(ev, state.obs["goal"], None, jnp.full((N,), TASK.success_distance, jnp.float32))
+
+
+def test_training_and_evaluation_paths_agree(world, start):
+    """The sampler's episodes replayed as a dataset under FreezeDone (evaluation's path) with the
+    same actions: identical observations, rewards, metrics and poses up to each episode's end;
+    after it, training has reset while evaluation keeps the final state."""
+    env = world["env"]
+    data = _as_dataset(world, start)
+    ev_env = FreezeDone(NavEnv(env.houses, data, reward_type=env.reward_type, task=TASK, camera=env.camera,
+                               render_options=env.render_options))
+    ev_reset, ev_step = jax.jit(FreezeDone.reset_batch), jax.jit(FreezeDone.step_batch)
+    ev = ev_reset(ev_env, jax.random.split(jax.random.key(5), N), data.episode(jnp.arange(N)))
+    compared = ("agent_xy", "agent_yaw", "camera_pitch", "reward", "done", "obs", "metrics")
+
+    def same(a, b, rows, what):
+        for name in compared:
+            for x, y in zip(jax.tree.leaves(getattr(a, name)), jax.tree.leaves(getattr(b, name))):
+                np.testing.assert_array_equal(np.asarray(x)[rows], np.asarray(y)[rows], err_msg=f"{what} {name}")
+
+    same(start, ev, np.arange(N), "reset")
+    rng = np.random.default_rng(0)
+    train, running, ends = start, np.ones(N, bool), []
+    for t in range(MAX_STEPS + 2):
+        actions = jnp.asarray(rng.choice(6, N, p=[0.06, 0.5, 0.12, 0.12, 0.1, 0.1]), jnp.int32)
+        train, before = world["step"](train, actions), ev
+        ev = ev_step(ev_env, ev, actions)
+        done = running & (np.asarray(train.done) > 0)
+        for name in ("truncation", "collided"):
+            np.testing.assert_array_equal(train.info[name][running], ev.info[name][running], err_msg=f"step {t} {name}")
+        np.testing.assert_array_equal(np.asarray(ev.info["steps"])[done], t + 1)  # not reset to 0
+        same(train, ev, running & ~done, f"step {t}")  # a finished episode's obs and pose: reset in training
+        for name in ("reward", "done", "metrics"):
+            for x, y in zip(jax.tree.leaves(getattr(train, name)), jax.tree.leaves(getattr(ev, name))):
+                np.testing.assert_array_equal(np.asarray(x)[running], np.asarray(y)[running], err_msg=f"step {t} {name}")
+        same(before, ev, ~running, f"frozen at step {t}")
+        ends += [(t, "stop" if np.asarray(train.info["truncation"])[i] == 0 else "time") for i in np.flatnonzero(done)]
+        running &= ~done
+    assert not running.any()
+    assert {"stop", "time"} <= {kind for _, kind in ends}

@@ -1,0 +1,31 @@
+"""The evaluation tasks, their goal kinds and success radii, and the goal modes of text goals
+(paper Sec. 5; REFERENCE.md). Shared by the evaluator, the sweep and the videos."""
+from __future__ import annotations
+
+from envs.config import OBJECT_SUCCESS_DISTANCE, TaskConfig
+
+# task -> (episode dataset kind, goal kind)
+TASKS = {"imagenav": ("imagenav", "image"), "objectnav": ("objectnav", "text"),
+         "instancenav_image": ("instancenav", "image"), "instancenav_text": ("instancenav", "text")}
+TASK_NOTES = {"imagenav": "goal image from the agent's own camera; success within 1.0 m of the goal",
+              "objectnav": "text goal = category; any instance; success within 0.1 m of a viewpoint",
+              "instancenav_image": "goal image from a camera unlike the agent's; one instance; 0.1 m",
+              "instancenav_text": "intrinsic + extrinsic description; one instance; 0.1 m"}
+GOAL_MODES = ("sei", "text", "nearest")
+
+
+def check_task(task: str, goal_mode: str | None = None) -> str:
+    """The goal mode used for `task` ('image' for image goals); ValueError naming a bad value."""
+    if task not in TASKS:
+        raise ValueError(f"task = {task!r}: expected one of {tuple(TASKS)}")
+    if TASKS[task][1] == "image":
+        return "image"
+    goal_mode = goal_mode or "sei"
+    if goal_mode not in GOAL_MODES:
+        raise ValueError(f"goal mode = {goal_mode!r}: expected one of {GOAL_MODES} for the text task {task}")
+    return goal_mode
+
+
+def success_distance(task: str) -> float:
+    """Success radius (m): 1.0 to the ImageNav goal, 0.1 to an object viewpoint (REFERENCE.md)."""
+    return TaskConfig.success_distance if TASKS[task][0] == "imagenav" else OBJECT_SUCCESS_DISTANCE
