@@ -115,15 +115,18 @@ class Rollout:
     key: Any
 
 
+@jax.jit
+def _start(env, index, seed_key) -> tuple:
+    """Episodes `index` (B,) at their dataset starts, and their keys fold_in(seed_key, index)."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(seed_key, i))(index)
+    return env.reset_batch(keys, env.source.episode(index)), keys
+
+
 @functools.lru_cache(maxsize=16)
 def _compiled(policy: Policy, chunk: int, deterministic: bool):
-    """jit of the start of a batch of episodes and of `chunk` steps (params and the environment
-    are arguments, so one program serves every checkpoint of a run and every task's dataset of
-    the same shapes). Episodes that ended are frozen by the env; their later actions are STOP."""
-
-    def init(env, index, seed_key) -> Rollout:
-        keys = jax.vmap(lambda i: jax.random.fold_in(seed_key, i))(index)
-        return Rollout(env.reset_batch(keys, env.source.episode(index)), policy.init_carry(index.shape[0]), keys)
+    """jit of `chunk` steps (params and the environment are arguments, so one program serves every
+    checkpoint of a run and every task's dataset of the same shapes). Episodes that ended are
+    frozen by the env; their later actions are STOP."""
 
     def run(params, env, s: Rollout, t0):
         def body(s: Rollout, t):
@@ -134,7 +137,7 @@ def _compiled(policy: Policy, chunk: int, deterministic: bool):
             return Rollout(states, carry, s.key), (states.agent_xy, states.agent_yaw, states.camera_pitch, action)
         return jax.lax.scan(body, s, t0 + jnp.arange(chunk))
 
-    return jax.jit(init), jax.jit(run)
+    return jax.jit(run)
 
 
 class EvalResult(NamedTuple):
@@ -170,7 +173,7 @@ def evaluate(policy_fn: Policy, params, dataset: EvalDataset, settings: EvalSett
     if b < 1:
         raise ValueError(f"num_envs = {num_envs}: must be >= 1")
     chunk = max(1, min(chunk_steps, settings.max_steps))
-    init, run = _compiled(policy_fn, chunk, deterministic)
+    run = _compiled(policy_fn, chunk, deterministic)
     env = eval_env(dataset, settings)
     seed_key = jax.random.key(seed)
     out = {m: np.zeros(e, np.float32) for m in METRICS}
@@ -181,7 +184,8 @@ def evaluate(policy_fn: Policy, params, dataset: EvalDataset, settings: EvalSett
                     dynamic_ncols=True, leave=False)
     for idx in batches:
         padded = np.concatenate([idx, np.full(b - len(idx), idx[-1])]).astype(np.int32)
-        s = init(env, jnp.asarray(padded), seed_key)
+        states, keys = _start(env, jnp.asarray(padded), seed_key)
+        s = Rollout(states, policy_fn.init_carry(b), keys)
         parts = {"xy": [np.asarray(s.env.agent_xy)[None]], "yaw": [np.asarray(s.env.agent_yaw)[None]],
                  "pitch": [np.asarray(s.env.camera_pitch)[None]], "action": []}
         for c in range(num_chunks):

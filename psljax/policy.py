@@ -20,7 +20,6 @@ from typing import Any, Callable, NamedTuple
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from psljax import augment as augment_lib
 from psljax import categorical, networks
@@ -214,7 +213,9 @@ def load_policy(run_dir: str, step="latest", clip=None) -> RunPolicy:
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = {"learner": {"params": jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=device),
                                                  abstract)}}
-    restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(target, partial_restore=True)))
+    restore_args = ocp.checkpoint_utils.construct_restore_args(target)
+    restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+        target, restore_args=restore_args, partial_restore=True)))
     params = restored["state"]["learner"]["params"]
     frozen = clip.params["image"] if "z_s" in acfg.inputs else None
     env_steps = int(step) * int(config.ppo.num_envs) * int(config.ppo.rollout_len)

@@ -140,7 +140,7 @@ TWO_DEVICES = textwrap.dedent("""
     for name, devices, shards in (("two", jax.devices(), None), ("one", jax.devices()[:1], 2)):
         tr = ppo.make_train(config, ex.env, ex.clip_fn, mesh=ppo.make_mesh(devices), num_shards=shards)
         runner = tr.init(jax.random.key(0), frozen)
-        assert len(runner.actors.prev_action.sharding.device_set) == len(devices)
+        assert len(runner.actors.carry.prev_action.sharding.device_set) == len(devices)
         p0 = jax.device_get(runner.learner.params)
         runner, m = tr.update_chunk(runner, frozen)
         out[name] = (p0, jax.device_get(runner.learner.params), jax.device_get(m))
