@@ -209,6 +209,8 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
       observation, in place of V(s_{t+1}).
     clip_fn(frozen, rgb (B, H, W, 3) float in [0, 1]) -> (B, D): the frozen CLIP image tower, for
       agent kinds that read z_s (computed once in the rollout, stored, never differentiated).
+      The agent acts through `psljax.policy.make_policy`, the evaluator's policy, with the
+      config's augmentation.
     mesh: devices the envs are sharded over (default: all). num_shards: minibatch blocks
       (default: the mesh size; pass it to reproduce a multi-device update on one device).
     """
