@@ -16,7 +16,8 @@ from ml_collections import ConfigDict
 
 from envs.rewards import ANGLE_REWARDS, REWARD_TYPES
 from envs.scene import house_seeds
-from psljax.ppo import TRUNCATIONS
+
+TRUNCATIONS = ("bootstrap", "terminal")  # ppo.truncation: a time-limit step bootstraps from V(s_t), or ends
 
 
 class Rule(NamedTuple):

@@ -20,6 +20,7 @@ import os
 from envs.cli import cli
 from envs.files import replacing, write_text
 from psljax import evaluate as ev
+from psljax import policy as policy_lib
 from psljax.checkpoint import DamagedCheckpoint
 
 
@@ -60,19 +61,20 @@ def sweep(run_dir: str, task: str, *, episodes_path: str | None = None, goal_mod
     ev.check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps)
     stem = os.path.join(run_dir, "eval", f"sweep-{task}-{goal_mode}")
     rows, damaged, prep, clip = [], {}, None, None
-    for step in ev.checkpoint_steps(run_dir):
+    for step in policy_lib.checkpoint_steps(run_dir):
         try:
-            run = ev.load_agent(run_dir, step, clip=clip)
+            run = policy_lib.load_policy(run_dir, step, clip=clip)
         except DamagedCheckpoint as err:
             damaged[step] = str(err)
             print(f"skipped: {err}")
             continue
-        if prep is None:  # the first readable checkpoint sets up the episodes and the policy
+        if prep is None:  # the first readable checkpoint sets up the episodes
             prep = ev.prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
                               cache_dir=cache_dir)
-            clip, policy = run.clip, run.policy(deterministic)
+            clip = run.clip
             os.makedirs(os.path.dirname(stem), exist_ok=True)
-        summary, _ = ev.run_methods(prep, {"agent": (policy, run.params)}, seeds=seeds, num_envs=num_envs,
+        summary, _ = ev.run_methods(prep, {"agent": (run.policy, run.params)}, seeds=seeds, num_envs=num_envs,
+                                    deterministic=deterministic,
                                     jsonl_path=f"{stem}-{step}.episodes.jsonl", progress=progress)
         o = summary["agent"]["overall"]
         rows.append({"step": step, "env_steps": run.env_steps,
