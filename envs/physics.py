@@ -106,7 +106,8 @@ def make_template(num_slots: int = DEFAULT_SLOTS,
     if not (isinstance(num_slots, int) and num_slots > 0):
         raise ValueError(f"num_slots = {num_slots!r}: must be a positive integer")
     mj_model = load_mjcf(template_mjcf(num_slots, agent), f"physics template with {num_slots} slots")
-    return mj_model, mjx.put_model(mj_model)
+    # This process's own device: mjx's default, jax.devices()[0], is process 0's under jax.distributed.
+    return mj_model, mjx.put_model(mj_model, device=jax.local_devices()[0])
 
 
 def proxy_distance(geoms: WorldGeoms, xy: jax.Array) -> jax.Array:
