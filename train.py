@@ -134,7 +134,10 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     state `ppo.Runner`, the last update's metrics). Raises FloatingPointError on a non-finite loss."""
     import jax
     if config.distributed:  # before anything touches a device (the imports below may)
-        jax.distributed.initialize()
+        from psljax import distributed
+        distributed.initialize()
+        run_dir = distributed.from_process_0(run_dir)
+    primary = jax.process_index() == 0  # the one process that writes config, logs and the bank
     from tqdm import tqdm
 
     from psljax import checkpoint, experiment, networks, ppo, support_bank
@@ -153,9 +156,10 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     frozen = jax.device_put(experiment.frozen_params(ex, config), trainer.shardings.learner)
     key = jax.random.key(int(config.seed))
     os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        f.write(config_json)
-    if config.support_bank.enabled and not resume:
+    if primary:
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            f.write(config_json)
+    if config.support_bank.enabled and not resume and primary:
         bank = support_bank.support_bank_from_store(ex.store, threshold=float(config.support_bank.threshold),
                                                     capacity=int(config.support_bank.capacity))
         support_bank.save_support_bank(bank, os.path.join(run_dir, support_bank.SUPPORT_BANK_FILE))
@@ -181,11 +185,12 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
         if mngr.latest_step() != step:
             checkpoint.save(mngr, step, r, config_json)
 
-    log = RunLog(run_dir, bool(config.log.tensorboard))
+    log = RunLog(run_dir, bool(config.log.tensorboard)) if primary else None
     total = int(config.total_steps)
     done = int(runner.learner.update_step) * trainer.steps_per_update
     next_ckpt = (math.floor(done / config.log.checkpoint_every) + 1) * config.log.checkpoint_every
-    bar = tqdm(total=total, initial=int(done), unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=total, initial=int(done), unit="step", unit_scale=True, disable=not (progress and primary),
+               dynamic_ncols=True)
     last, t_train = {}, time.time()
     stop = StopRequest()
     try:
@@ -200,7 +205,8 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
                                          f"checkpoint is kept in {run_dir}")
             for i in range(len(metrics["loss/loss"])):
                 last = dict(_row(metrics, i), sps=sps, env_steps=int(metrics["update_step"][i]) * trainer.steps_per_update)
-                log.write(last["env_steps"], last)
+                if log:
+                    log.write(last["env_steps"], last)
             done = last["env_steps"]
             bar.update(int(done) - bar.n)
             bar.set_postfix(sps=f"{sps:.0f}", ret=f"{last['episode/return']:.2f}",
@@ -214,7 +220,8 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     finally:
         stop.restore()
         bar.close()
-        log.close()
+        if log:
+            log.close()
     save(runner)
     if stop.requested:
         print(f"interrupted: final checkpoint of update {int(runner.learner.update_step)} written")

@@ -12,7 +12,7 @@ def base_config() -> ConfigDict:
     c.name = "psl"
     c.seed = 0
     c.total_steps = 1_000_000_000          # 1G env steps (paper)
-    c.distributed = False                  # jax.distributed.initialize() for several hosts
+    c.distributed = False                  # several hosts: jax.distributed from JAX_* variables (README)
 
     c.agent = ConfigDict(dict(
         kind="psl",                        # psl | zson | semantic_only | layout_only
