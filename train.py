@@ -167,7 +167,10 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     config.json."""
     import jax
     if config.distributed:  # before anything touches a device (the imports below may)
-        jax.distributed.initialize()
+        from psljax import distributed
+        distributed.initialize()
+        run_dir = distributed.from_process_0(run_dir)
+    primary = jax.process_index() == 0  # the one process that writes config, logs and the bank
     from tqdm import tqdm
 
     from envs.files import write_text
@@ -198,11 +201,14 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     compiled = trainer.update_chunk.lower(runner, frozen).compile()
     jax.block_until_ready(runner)
     if resume:
-        write_text(os.path.join(run_dir, "config.json"), config_json)
-    else:
+        if primary:
+            write_text(os.path.join(run_dir, "config.json"), config_json)
+    elif primary:
         run_dir = run_log.claim_run_dir(run_dir, config_json, unique=unique)
+    if config.distributed:  # every process writes its checkpoint shards into the folder process 0 claimed
+        run_dir = distributed.from_process_0(run_dir)
     mngr = checkpoint.manager(run_dir, int(config.log.keep_checkpoints))
-    if config.support_bank.enabled and not resume:
+    if config.support_bank.enabled and not resume and primary:
         bank = support_bank.support_bank_from_store(ex.store, threshold=float(config.support_bank.threshold),
                                                     capacity=int(config.support_bank.capacity))
         support_bank.save_support_bank(bank, os.path.join(run_dir, support_bank.SUPPORT_BANK_FILE))
@@ -218,11 +224,12 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
         if mngr.latest_step() != step:
             checkpoint.save(mngr, step, r, config_json)
 
-    log = RunLog(run_dir, bool(config.log.tensorboard))
+    log = RunLog(run_dir, bool(config.log.tensorboard)) if primary else None
     total = int(config.total_steps)
     done = int(runner.learner.update_step) * trainer.steps_per_update
     next_ckpt = (math.floor(done / config.log.checkpoint_every) + 1) * config.log.checkpoint_every
-    bar = tqdm(total=total, initial=int(done), unit="step", unit_scale=True, disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=total, initial=int(done), unit="step", unit_scale=True, disable=not (progress and primary),
+               dynamic_ncols=True)
     last, t_train = {}, time.time()
     stop = StopRequest()
     try:
@@ -237,7 +244,8 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
                                          f"checkpoint is kept in {run_dir}")
             for i in range(len(metrics["loss/loss"])):
                 last = dict(_row(metrics, i), sps=sps, env_steps=int(metrics["update_step"][i]) * trainer.steps_per_update)
-                log.write(last["env_steps"], last)
+                if log:
+                    log.write(last["env_steps"], last)
             done = last["env_steps"]
             bar.update(int(done) - bar.n)
             bar.set_postfix(sps=f"{sps:.0f}", ret=f"{last['episode/return']:.2f}",
@@ -251,7 +259,8 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     finally:
         stop.restore()
         bar.close()
-        log.close()
+        if log:
+            log.close()
     save(runner)
     if stop.requested:
         print(f"interrupted: final checkpoint of update {int(runner.learner.update_step)} written")
