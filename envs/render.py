@@ -505,7 +505,7 @@ def _check_pose(position, yaw, pitch, batch: tuple[int, ...]) -> None:
         if np.shape(v) != want:
             raise ValueError(f"render: {name} has shape {np.shape(v)}, expected {want}")
     for name, v, ok, want in (("position", position, np.isfinite, "finite"), ("yaw", yaw, np.isfinite, "finite"),
-                              ("pitch", pitch, lambda x: np.abs(x) <= np.pi / 2, "in [-pi/2, pi/2] rad")):
+                              ("pitch", pitch, lambda x: np.abs(x) <= np.float32(np.pi / 2), "in [-pi/2, pi/2] rad")):
         if isinstance(v, jax.core.Tracer):
             continue
         x = np.asarray(v, np.float64).reshape(-1, 3 if name == "position" else 1)

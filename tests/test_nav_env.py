@@ -192,8 +192,9 @@ def test_reward_type_reaches_the_angle(world, start):
     env = world["env"]
     zson = NavEnv(env.houses, env.source, reward_type="zson", task=TASK, camera=env.camera)
     ep = jax.tree.map(lambda x: x[0], start.episode).replace(goal_yaw=0.4, goal_pitch=math.radians(-30.0))
-    assert float(env._angle(0.4, 0.0, ep)) == pytest.approx(0.0, abs=1e-6)
-    assert float(zson._angle(0.4, 0.0, ep)) == pytest.approx(math.radians(30.0), abs=1e-5)
+    assert float(env._angle(0.4, ep)) == pytest.approx(0.0, abs=1e-6)
+    # zson: the body (yaw 0.4, never pitched) against the goal view's full orientation
+    assert float(zson._angle(0.4, ep)) == pytest.approx(math.radians(30.0), abs=1e-5)
 
 
 def test_bad_inputs_name_the_field(world):

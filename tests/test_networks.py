@@ -107,10 +107,31 @@ def test_resnet_presets(arch, dim):
     net = networks.RESNETS[arch](width=8, groups=4)
     x = jax.ShapeDtypeStruct((2, 32, 32, 3), jnp.float32)
     params = jax.eval_shape(net.init, jax.random.key(1), x)  # shapes only: no compilation
-    assert jax.eval_shape(net.apply, params, x).shape == (2, dim)
+    assert jax.eval_shape(net.apply, params, x).shape == (2, 1, 1, dim)  # the last stage's map (32 px / 32)
     n_conv = sum(1 for leaf in jax.tree.leaves(params) if leaf.ndim == 4)
     # stem + 2 (3 for bottlenecks) per block + a projection where width or stride changes
     assert n_conv == {"resnet9": 1 + 8 + 3, "resnet18": 1 + 16 + 3, "resnet50": 1 + 48 + 4}[arch]
+
+
+@pytest.mark.parametrize("size", [32, 64, 128])
+def test_spatial_encoder_keeps_the_map(size):
+    """pool='spatial' (habitat's ResNetEncoder): the compressed map flattened holds about 2048 values
+    and feeds a Linear with no activation; pool='gap' averages the map away."""
+    x = jax.ShapeDtypeStruct((2, size, size, 3), jnp.float32)
+    for pool in networks.ENCODER_POOLS:
+        enc = networks.ObservationEncoder("resnet9", 8, 4, size, 128, pool)
+        params = jax.eval_shape(enc.init, jax.random.key(0), x)["params"]
+        assert jax.eval_shape(enc.apply, {"params": params}, x).shape == (2, 128)
+        dense = [k for k in params if k.startswith("Dense")]
+        fan_in = params[dense[0]]["kernel"].shape[0]
+        if pool == "gap":
+            assert fan_in == 64 and "compression" not in params
+        else:
+            h = max(size // 32, 1)
+            assert fan_in == h * h * params["compression"]["kernel"].shape[-1] and 1024 <= fan_in <= 4096
+    out = networks.ObservationEncoder("resnet9", 8, 4, 32, 16, "spatial").init_with_output(
+        jax.random.key(0), -jnp.ones((1, 32, 32, 3)))[0]
+    assert float(jnp.min(out)) < 0  # no ReLU after the layout Linear (PSL)
 
 
 def test_sobel_matches_scipy():
