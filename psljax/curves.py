@@ -5,7 +5,8 @@
 Reads each run's metrics.csv (one row per PPO update; episode/* columns are means over the
 episodes that ended in that update). Runs that share a label (seeds) are drawn as their mean with
 a band from the lowest to the highest seed; each curve is a moving average over `--window` env
-steps. Prints a table of the last window's means per label.
+steps. Prints a table of the last window's means per label, and with `--eval REPORT` the runs'
+held-out evaluation (eval.py's report) with 95 % bootstrap intervals over seeds and episodes.
 """
 from __future__ import annotations
 
@@ -70,6 +71,45 @@ def plot(runs: dict[str, list[dict]], out: str, window: float, title: str = "") 
     return summary
 
 
+def bootstrap_interval(per_seed: list[np.ndarray], reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """(mean, lo, hi) in percent of 0/1 or [0, 1] per-episode values, one array per training seed:
+    the mean over seeds and a 95 % interval from resampling seeds, then episodes within each."""
+    rng = np.random.default_rng(seed)
+    means = np.empty(reps)
+    for r in range(reps):
+        pick = rng.integers(len(per_seed), size=len(per_seed))
+        means[r] = np.mean([rng.choice(per_seed[i], size=len(per_seed[i])).mean() for i in pick])
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return 100 * float(np.mean([x.mean() for x in per_seed])), 100 * float(lo), 100 * float(hi)
+
+
+def eval_table(runs: dict[str, list[str]], report: str) -> str:
+    """Markdown rows of SR and SPL with 95 % intervals from each run's eval/<report>.json (eval.py),
+    one row per label (its runs are seeds), plus the random and forward-only rows of the first run."""
+    import json
+
+    def episodes(run_dir, method):
+        path = os.path.join(run_dir, "eval", f"{report}.json")
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{run_dir}: no eval/{report}.json (run eval.py on it first)")
+        rows = [e for e in json.load(open(path))["episodes"] if e["method"] == method]
+        return {m: np.array([e[m] for e in rows], float) for m in ("success", "spl")}, len(rows)
+
+    lines = ["| agent | seeds | episodes | SR % (95 % CI) | SPL % (95 % CI) |", "| --- | --- | --- | --- | --- |"]
+    first = next(iter(runs.values()))[0]
+    agent = json.load(open(os.path.join(first, "eval", f"{report}.json")))["methods"]
+    rows = [(label, dirs, next(m for m in agent if m not in ("random", "forward"))) for label, dirs in runs.items()]
+    rows += [(m, [first], m) for m in ("random", "forward") if m in agent]
+    for label, dirs, method in rows:
+        eps = [episodes(d, method) for d in dirs]
+        cells = []
+        for m in ("success", "spl"):
+            mean, lo, hi = bootstrap_interval([e[m] for e, _ in eps])
+            cells.append(f"{mean:.1f} ({lo:.1f}-{hi:.1f})")
+        lines.append(f"| {label} | {len(dirs)} | {sum(n for _, n in eps)} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", help="run folders (each with metrics.csv)")
@@ -77,18 +117,22 @@ def main(argv=None) -> dict:
     p.add_argument("--out", required=True, help="PNG path")
     p.add_argument("--window", type=float, default=20_000, help="moving-average window in env steps")
     p.add_argument("--title", default="")
+    p.add_argument("--eval", default="", metavar="REPORT",
+                   help="also print SR/SPL with 95 %% intervals from each run's eval/REPORT.json, e.g. imagenav-image")
     args = p.parse_args(argv)
     labels = args.labels or [os.path.basename(os.path.normpath(r)) for r in args.runs]
     if len(labels) != len(args.runs):
         p.error(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
-    runs = defaultdict(list)
+    folders = defaultdict(list)
     for label, run in zip(labels, args.runs):
-        runs[label].append(read_metrics(run))
-    summary = plot(dict(runs), args.out, args.window, args.title)
+        folders[label].append(run)
+    summary = plot({k: [read_metrics(r) for r in v] for k, v in folders.items()}, args.out, args.window, args.title)
     print(f"{'label':28s} {'success %':>10s} {'SPL %':>8s} {'ep. length':>10s}   (last {args.window:.0f} steps)")
     for label, s in summary.items():
         print(f"{label:28s} {s['episode/success']:>10.1f} {s['episode/spl']:>8.1f} {s['episode/num_steps']:>10.1f}")
     print(f"wrote {args.out}")
+    if args.eval:
+        print(eval_table(dict(folders), args.eval))
     return summary
 
 

@@ -1,0 +1,60 @@
+"""psljax.curves: moving averages against a plain loop, bootstrap intervals, the plot and eval table."""
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from psljax import curves
+
+
+def _run(tmp_path, name, success, seed=0):
+    """A run folder with metrics.csv (one row per 512 steps) and an eval report of 100 episodes."""
+    run = tmp_path / name
+    os.makedirs(run / "eval")
+    with open(run / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps", "episode/success", "episode/spl", "episode/num_steps"])
+        for i, s in enumerate(success):
+            w.writerow([512 * (i + 1), "" if np.isnan(s) else s, s / 2, 10])
+    rng = np.random.default_rng(seed)
+    eps = [{"method": m, "success": float(v), "spl": float(v) * 0.5}
+           for m, p in (("psl", 0.3), ("random", 0.05)) for v in rng.random(100) < p]
+    json.dump({"methods": {"psl": {}, "random": {}}, "episodes": eps}, open(run / "eval" / "imagenav-image.json", "w"))
+    return str(run)
+
+
+def test_smooth_matches_a_loop():
+    rng = np.random.default_rng(0)
+    steps = np.arange(1, 101) * 512.0
+    values = rng.random(100)
+    values[[3, 50]] = np.nan
+    grid = np.array([5000.0, 25_600.0, 51_200.0])
+    want = [np.nanmean([v for s, v in zip(steps, values) if g - 10_000 < s <= g]) for g in grid]
+    np.testing.assert_allclose(curves.smooth(steps, values, 10_000, grid), want)
+
+
+def test_bootstrap_interval_brackets_the_mean_and_narrows():
+    rng = np.random.default_rng(1)
+    small = [(rng.random(50) < 0.4).astype(float) for _ in range(3)]
+    large = [(rng.random(2000) < 0.4).astype(float) for _ in range(3)]
+    for per_seed in (small, large):
+        mean, lo, hi = curves.bootstrap_interval(per_seed)
+        assert mean == pytest.approx(100 * np.mean([x.mean() for x in per_seed]))
+        assert lo < mean < hi
+    assert np.subtract(*curves.bootstrap_interval(large)[:0:-1]) < np.subtract(*curves.bootstrap_interval(small)[:0:-1])
+
+
+def test_cli_plots_and_tables(tmp_path, capsys):
+    a = [_run(tmp_path, f"a{s}", np.linspace(0, 0.4, 40), seed=s) for s in range(2)]
+    b = _run(tmp_path, "b", np.full(40, 0.1), seed=5)
+    out = tmp_path / "c.png"
+    summary = curves.main([*a, b, "--labels", "up", "up", "flat", "--out", str(out), "--window", "4000",
+                           "--eval", "imagenav-image"])
+    assert out.stat().st_size > 1000
+    assert summary["up"]["episode/success"] > 30 and summary["flat"]["episode/success"] == pytest.approx(10)
+    text = capsys.readouterr().out
+    assert "| up | 2 | 200 |" in text and "| flat | 1 | 100 |" in text and "| random | 1 | 100 |" in text
+    with pytest.raises(FileNotFoundError, match="no metrics.csv"):
+        curves.read_metrics(str(tmp_path))
