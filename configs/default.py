@@ -5,6 +5,11 @@ A few small houses, 32 px frames, a miniature ResNet, the shipped offline VLM `p
 goal views are rendered at its native 64 px), 16 envs; short episodes with near goals so that
 learning shows in the logs. `--config.clip.name=RN50 --config.clip.pretrained=openai` (or a
 checkpoint path) switches to open_clip weights.
+
+It cannot learn ImageNav in its budget. On 200 val episodes (10 held-out 2-room houses, goals 1-3 m
+away) it reaches 6.5 % success (95 % interval 3.5-10.0, seed 0), against 3.0 % for the random
+policy and 0 % for forward-only. The issue 9 target is 40 %. docs/LEARNING.md has the controlled
+runs behind this figure.
 """
 from configs.base import base_config
 
