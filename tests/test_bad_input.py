@@ -129,6 +129,15 @@ def test_train_refuses_bad_values_before_building(root, capsys, override, match)
                          "--cache-dir=/nonexistent/never-built", "--no-progress"], capsys, root, match)
 
 
+def test_offline_clip_weights_are_one_line(root, capsys):
+    """open_clip weights that cannot be fetched (conftest sets HF_HUB_OFFLINE=1): one line saying
+    how to supply them, before any house is built."""
+    workdir = str(root / "runs")
+    run_cli(train.main, ["--config=configs/tiny.py", "--config.clip.name=RN50", "--config.clip.pretrained=openai",
+                         f"--workdir={workdir}", "--cache-dir=/nonexistent/never-built", "--no-progress"], capsys,
+            root, "CLIP weights RN50/openai could not be fetched")
+
+
 CONFIG_FILES = {
     "no_get_config.py": ("c = 1\n", "defines no get_config()"),
     "syntax.py": ("def get_config(:\n", "syntax.py line 1"),

@@ -274,7 +274,7 @@ def test_bad_inputs_raise_clear_errors():
 
 def test_offline_pretrained_tag_says_how_to_supply_weights():
     """conftest sets HF_HUB_OFFLINE=1; these machines hold no hub weights."""
-    with pytest.raises(RuntimeError, match="RN50/openai.*pretrained='/path/to/open_clip_pytorch_model.bin'.*HF_HOME"):
+    with pytest.raises(ConnectionError, match="RN50/openai.*pretrained='/path/to/open_clip_pytorch_model.bin'.*HF_HOME"):
         load_clip("RN50", pretrained="openai")
 
 

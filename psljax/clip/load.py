@@ -142,7 +142,8 @@ def load_clip(name: str, pretrained: Union[str, None] = None, *, seed: int = 0, 
     except RuntimeError as err:
         if pretrained is None or "download" not in str(err).lower():
             raise
-        raise RuntimeError(f"CLIP weights {model_id} could not be fetched (offline?): " + _weights_hint(name)) from err
+        # ConnectionError (an OSError): the CLIs print it as one line, like any missing file
+        raise ConnectionError(f"CLIP weights {model_id} could not be fetched (offline?): " + _weights_hint(name)) from err
     return bundle_from_torch(model.eval(), {**config, "quick_gelu": quick_gelu}, model_id,
                              tokenizer_name=name, dtype=dtype)
 
