@@ -57,7 +57,10 @@ def load_config_file(spec: str) -> ConfigDict:
                          f"drop ':{arg}'")
     if not arg and any(p.default is p.empty for p in params):
         raise ValueError(f"--config={spec}: get_config of {path} needs a variant: --config={path}:<variant>")
-    config = get_config(arg) if arg else get_config()
+    try:
+        config = get_config(arg) if arg else get_config()
+    except TypeError as err:  # ml_collections refuses a value of the wrong type for a recipe field
+        raise ValueError(f"--config={spec}: get_config() of {path} failed: {err}") from None
     if not isinstance(config, ConfigDict):
         raise ValueError(f"--config={spec}: get_config() of {path} returned a {type(config).__name__}, "
                          f"not an ml_collections ConfigDict")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import tempfile
 
 
 @contextlib.contextmanager
@@ -26,3 +27,11 @@ def write_text(path: str, text: str) -> None:
     """Replace `path` with `text` atomically (`replacing`)."""
     with replacing(path) as f:
         f.write(text)
+
+
+def check_writable(folder: str) -> None:
+    """OSError naming `folder` unless it exists (or can be made) and a file can be created in it;
+    cheap, for a check before anything expensive runs. Creates at most the folder."""
+    os.makedirs(folder, exist_ok=True)
+    with tempfile.TemporaryFile(dir=folder):
+        pass

@@ -544,15 +544,15 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     import json
     import os
 
-    from envs.files import write_text
+    from envs.files import check_writable, write_text
     goal_mode = check_task(task, goal_mode)
     check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps, videos=videos)
     step = resolve_checkpoint(run_dir, checkpoint, task, goal_mode)
+    out_dir = os.path.join(run_dir, "eval")
+    check_writable(out_dir)  # a read-only run folder is found before anything is loaded or compiled
     run = policy_lib.load_policy(run_dir, step)
     prep = prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
                    cache_dir=cache_dir)
-    out_dir = os.path.join(run_dir, "eval")
-    os.makedirs(out_dir, exist_ok=True)
     stem = os.path.join(out_dir, f"{task}-{goal_mode}")
     name = str(run.agent_cfg.kind)
     methods = {name: (run.policy, run.params)}

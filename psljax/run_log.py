@@ -6,7 +6,8 @@ import csv
 import itertools
 import math
 import os
-import tempfile
+
+from envs.files import check_writable
 
 
 def _taken(path: str) -> bool:
@@ -23,10 +24,7 @@ def check_claimable(run_dir: str, unique: bool = False) -> None:
     """Before anything is built: OSError naming the folder if run_dir's parent cannot be created or
     written (a read-only --workdir), and without `unique`, FileExistsError if run_dir exists and is
     not an empty folder. Creates at most the parent folder."""
-    parent = os.path.dirname(os.path.abspath(run_dir))
-    os.makedirs(parent, exist_ok=True)
-    with tempfile.TemporaryFile(dir=parent):
-        pass
+    check_writable(os.path.dirname(os.path.abspath(run_dir)))
     if not unique and _taken(run_dir):
         raise _taken_error(run_dir)
 

@@ -147,6 +147,8 @@ CONFIG_FILES = {
     "zero_size.py": ("from configs.tiny import get_config as tiny\n\ndef get_config():\n    c = tiny()\n"
                      "    c.env.image_size = 0\n    return c\n", "env.image_size = 0: must be an integer >= 1"),
     "needs_variant.py": ("def get_config(row):\n    return None\n", "needs a variant"),
+    "wrong_type.py": ("from configs.tiny import get_config as tiny\n\ndef get_config():\n    c = tiny()\n"
+                      "    c.total_steps = 'many'\n    return c\n", "get_config() of"),
 }
 
 
@@ -243,6 +245,16 @@ def test_eval_names_a_run_that_is_not_one(root, capsys):
     bad.write_text("{oops")
     run_cli(eval_cli.main, ["--run", str(root / "runs" / "prior"), "--task", "imagenav"], capsys, root,
             "config.json is not JSON")
+
+
+def test_unwritable_eval_folder_is_one_line_before_loading(root, capsys):
+    """RUN/eval that cannot take a file (here a plain file where the folder should be; root can
+    write to any read-only folder) fails in one line naming it, before the policy is loaded."""
+    run = root / "runs" / "other"
+    run.mkdir()
+    save_state(run)
+    (run / "eval").write_text("not a folder")
+    run_cli(eval_cli.main, ["--run", str(run), "--task", "imagenav"], capsys, root, str(run / "eval"))
 
 
 def test_a_damaged_checkpoint_is_one_line_naming_the_step(root, capsys):
