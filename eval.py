@@ -23,7 +23,7 @@ from envs.cli import cli  # noqa: E402
 
 
 def parse_args(argv):
-    from psljax.evaluate import GOAL_MODES, TASKS
+    from psljax.tasks import GOAL_MODES, TASKS
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", help="run directory made by train.py")
     p.add_argument("--task", choices=tuple(TASKS))
@@ -43,24 +43,19 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if not args.list_tasks and (not args.run or not args.task):
         p.error("--run and --task are required (or --list-tasks)")
-    if args.all_checkpoints:
-        ignored = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--videos", args.videos),
-                                            ("--no-baselines", args.no_baselines)) if given]
-        if ignored:
-            raise ValueError(f"--all-checkpoints evaluates every checkpoint without videos or baselines: drop "
-                             f"{', '.join(ignored)}")
+    ignored = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--videos", args.videos),
+                                        ("--no-baselines", args.no_baselines)) if given and args.all_checkpoints]
+    if ignored:
+        raise ValueError(f"--all-checkpoints runs without videos or baselines: drop {', '.join(ignored)}")
     return args
 
 
 @cli
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    from psljax import evaluate
+    from psljax import evaluate, tasks
     if args.list_tasks:
-        for task, note in evaluate.TASK_NOTES.items():
-            modes = "image goal" if evaluate.TASKS[task][1] == "image" else "goal modes " + ", ".join(evaluate.GOAL_MODES)
-            print(f"{task:18s} {note} ({modes})")
-        return None
+        return print(tasks.describe())
     common = dict(episodes_path=args.episodes, goal_mode=args.goal_mode, seeds=args.seeds, num_envs=args.num_envs,
                   deterministic=args.deterministic, max_steps=args.max_steps, cache_dir=args.cache_dir,
                   progress=not args.no_progress)

@@ -42,7 +42,7 @@ from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.physics import MOVE_FORWARD, NUM_ACTIONS, STOP
 from envs.scene import Scene, stack_scenes
 from psljax import policy as policy_lib
-from psljax.policy import Policy
+from psljax.policy import Policy, RunPolicy
 from psljax.tasks import GOAL_MODES, TASK_NOTES, TASKS, check_task, success_distance  # noqa: F401  (eval.py's names)
 
 METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "num_steps", "collisions")

@@ -11,7 +11,6 @@ import os
 import shutil
 from typing import Any, Callable, NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 

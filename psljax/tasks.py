@@ -34,3 +34,10 @@ def check_task(task: str, goal_mode: str | None = None) -> str:
 def success_distance(task: str) -> float:
     """Success radius (m): 1.0 to the ImageNav goal, 0.1 to an object viewpoint (REFERENCE.md)."""
     return TaskConfig.success_distance if TASKS[task][0] == "imagenav" else OBJECT_SUCCESS_DISTANCE
+
+
+def describe() -> str:
+    """One line per task: its note and its goal kind or goal modes (`eval.py --list-tasks`)."""
+    return "\n".join(f"{task:18s} {note} ("
+                     + ("image goal" if TASKS[task][1] == "image" else "goal modes " + ", ".join(GOAL_MODES)) + ")"
+                     for task, note in TASK_NOTES.items())

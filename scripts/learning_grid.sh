@@ -14,8 +14,7 @@ WORK=${WORK:-runs/grid}; CONFIG=${CONFIG:-configs/default.py}; PY=${PY:-python3}
 T_RUN=${T_RUN:-480}; EVAL=${EVAL:-imagenav}
 mkdir -p "$WORK/logs"
 # One process builds the shared goal-view store first, so the parallel runs only read it.
-$PY -c "import sys; sys.argv=['x']; import train; from psljax import experiment; \
-experiment.build(train.load_config_file('$CONFIG'))" >"$WORK/logs/store.log" 2>&1 || { tail "$WORK/logs/store.log"; exit 1; }
+$PY -c "from psljax import experiment, recipes; experiment.build(recipes.load_config_file('$CONFIG'))" >"$WORK/logs/store.log" 2>&1 || { tail "$WORK/logs/store.log"; exit 1; }
 one() {  # one LABEL SEED OVERRIDES...
   local label=$1 seed=$2; shift 2
   local log="$WORK/logs/$label-s$seed.log"

@@ -17,7 +17,7 @@ from configs.tiny import get_config
 from conftest import damage_checkpoint
 from envs import episodes, render
 from envs.scene import Primitive, Room, Scene, pack_scene
-from psljax import checkpoint, config_check, goal_store, run_log
+from psljax import checkpoint, config_check, goal_store, run_log, training
 from psljax import support_bank as sb
 
 
@@ -186,7 +186,7 @@ def test_train_refuses_bad_arguments(root, capsys, argv, match):
 def test_train_refuses_a_folder_that_holds_a_run_before_building(root, capsys):
     before = snapshot(root)
     with pytest.raises(FileExistsError, match="prior already exists and is not empty"):
-        train.train(get_config(), str(root / "runs" / "prior"), cache_dir="/nonexistent/never-built")
+        training.train(get_config(), str(root / "runs" / "prior"), cache_dir="/nonexistent/never-built")
     assert snapshot(root) == before
 
 
@@ -286,7 +286,7 @@ def test_failed_resume_keeps_config_json(root):
     config.agent.core_hidden = 32
     before = snapshot(root)
     with pytest.raises(ValueError, match="agent.core_hidden"):
-        train.train(config, str(prior), resume=True, cache_dir="/nonexistent/never-built")
+        training.train(config, str(prior), resume=True, cache_dir="/nonexistent/never-built")
     assert snapshot(root) == before
 
 

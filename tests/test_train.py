@@ -17,7 +17,7 @@ import pytest
 import train
 from configs.tiny import get_config
 from conftest import damage_checkpoint
-from psljax import checkpoint, experiment
+from psljax import checkpoint, experiment, training
 
 
 @pytest.fixture(scope="module")
@@ -35,15 +35,15 @@ def test_resume_continues_exactly(tmp_path, cache_dir):
     config = get_config()
     per_update = config.ppo.num_envs * config.ppo.rollout_len
     config.total_steps = 4 * per_update
-    straight, _ = train.train(config, str(tmp_path / "straight"), cache_dir=cache_dir, progress=False)
+    straight, _ = training.train(config, str(tmp_path / "straight"), cache_dir=cache_dir, progress=False)
 
     config = get_config()
     config.total_steps = 2 * per_update
-    train.train(config, str(tmp_path / "split"), cache_dir=cache_dir, progress=False)
+    training.train(config, str(tmp_path / "split"), cache_dir=cache_dir, progress=False)
     args, overrides = train.parse_args(["--resume", str(tmp_path / "split"), f"--config.total_steps={4 * per_update}",
                                         "--no-progress", f"--cache-dir={cache_dir}"])
     cfg, run_dir = train.resolve_config(args, overrides)
-    resumed, last = train.train(cfg, run_dir, resume=True, cache_dir=cache_dir, progress=False)
+    resumed, last = training.train(cfg, run_dir, resume=True, cache_dir=cache_dir, progress=False)
 
     assert int(resumed.learner.update_step) == int(straight.learner.update_step) == 4
     for a, b in zip(params_of(straight), params_of(resumed)):
@@ -60,10 +60,10 @@ def test_resume_continues_exactly(tmp_path, cache_dir):
 def test_bad_resumes_change_nothing(tmp_path, cache_dir):
     config = get_config()
     config.total_steps = config.ppo.num_envs * config.ppo.rollout_len * 2
-    train.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
+    training.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
     config.agent.core_hidden = 32
     with pytest.raises(ValueError, match=r"agent.core_hidden: 64 \(checkpoint\) vs 32 \(now\)"):
-        train.train(config, str(tmp_path), resume=True, cache_dir="/nonexistent/never-built", progress=False)
+        training.train(config, str(tmp_path), resume=True, cache_dir="/nonexistent/never-built", progress=False)
 
 
     # a damaged checkpoint, found only after the houses and store are built: one line naming it, and
@@ -73,7 +73,7 @@ def test_bad_resumes_change_nothing(tmp_path, cache_dir):
     saved = (tmp_path / "config.json").read_text()
     damage_checkpoint(tmp_path, 2, "state")
     with pytest.raises(checkpoint.DamagedCheckpoint, match="checkpoint 2 .* is damaged"):
-        train.train(config, str(tmp_path), resume=True, cache_dir=cache_dir, progress=False)
+        training.train(config, str(tmp_path), resume=True, cache_dir=cache_dir, progress=False)
     assert (tmp_path / "config.json").read_text() == saved
 
 
@@ -82,7 +82,7 @@ def test_training_beats_a_random_policy(tmp_path, cache_dir):
     32 of 320 updates clearly beats uniformly random actions on the same env (fixed seeds)."""
     config = get_config()
     config.total_steps = 320 * config.ppo.num_envs * config.ppo.rollout_len
-    train.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
+    training.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
     with open(tmp_path / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     tail = rows[-32:]
@@ -136,13 +136,13 @@ def test_bad_inputs_fail_before_compiling(tmp_path, cache_dir, override, error, 
         section, field = k.split(".")
         config[section][field] = v
     with pytest.raises(error, match=match):
-        train.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
+        training.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
 
 
 def test_nonfinite_loss_names_the_update():
     metrics = {"loss/loss": np.array([0.3, np.nan, 0.1]), "update_step": np.array([7, 8, 9])}
-    assert train.first_nonfinite(metrics) == 8
-    assert train.first_nonfinite({"loss/loss": np.array([0.3]), "update_step": np.array([7])}) is None
+    assert training.first_nonfinite(metrics) == 8
+    assert training.first_nonfinite({"loss/loss": np.array([0.3]), "update_step": np.array([7])}) is None
 
 
 def logged_rows(run_dir) -> int:
