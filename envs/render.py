@@ -659,6 +659,19 @@ def save_png(path: str, rgb) -> None:
 # ----------------------------------------------------------------------------------------------
 # Benchmark: python -m envs.render --bench [--num-envs 64 256] [--size 32 64] [--methods ...]
 
+def _timed(fn, repeats: int):
+    """(first result, seconds of the first call (compile included), median seconds of `repeats` more)."""
+    t0 = time.perf_counter()
+    res = jax.block_until_ready(fn())
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return res, compile_s, float(np.median(times))
+
+
 def _bench_cameras(scenes: list[Scene], num_envs: int, seed: int = 0):
     """num_envs cameras at 0.88 m, spread over the houses' rooms, random yaw, pitch in +-30 deg."""
     rng = np.random.default_rng(seed)
@@ -700,15 +713,7 @@ def bench(num_envs=(64,), sizes=(32, 64), methods=METHODS, depth_only=(False, Tr
                     fn = functools.partial(render_depth_batch if d_only else render_batch, height=size,
                                            width=size, hfov_deg=hfov_deg, method=method, k=k, tile=tile, chunk=chunk,
                                            budget=budget)
-                    t0 = time.perf_counter()
-                    jax.block_until_ready(fn(packed, *cams))
-                    compile_s = time.perf_counter() - t0
-                    times = []
-                    for _ in range(repeats):
-                        t0 = time.perf_counter()
-                        jax.block_until_ready(fn(packed, *cams))
-                        times.append(time.perf_counter() - t0)
-                    dt = float(np.median(times))
+                    _, compile_s, dt = _timed(lambda: fn(packed, *cams), repeats)
                     row = dict(method=method, shade=not d_only, B=b, size=size, P=p, compile_s=compile_s,
                                frames_per_s=b / dt, rays_per_s=b * size * size / dt)
                     rows.append(row)
@@ -744,7 +749,8 @@ def bench_mjx_peer(num_envs: int = 64, size: int = 64, repeats: int = 3, hfov_de
         norm = jnp.linalg.norm(rays, axis=-1)
         o = jnp.broadcast_to(pos[:, None, None], rays.shape).reshape(-1, 3)
         dist, _ = jax.vmap(lambda p, v: mjx.ray(m, d, p, v, group))(o, (rays / norm[..., None]).reshape(-1, 3))
-        z = dist.reshape(norm.shape) / norm
+        dist = dist.reshape(norm.shape)
+        z = dist / norm
         return jnp.where((dist >= 0) & (z <= max_depth), z, max_depth)
 
     ours = functools.partial(render_depth_batch, height=size, width=size, hfov_deg=hfov_deg, max_depth=max_depth,
@@ -752,15 +758,8 @@ def bench_mjx_peer(num_envs: int = 64, size: int = 64, repeats: int = 3, hfov_de
     out = {}
     for name, fn in (("psljax cull", lambda: ours(packed, idx, pos, yaw, pitch)),
                      ("mjx.ray vmapped", lambda: mjx_depth(pos, yaw, pitch))):
-        t0 = time.perf_counter()
-        res = jax.block_until_ready(fn())
-        compile_s = time.perf_counter() - t0
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            times.append(time.perf_counter() - t0)
-        out[name] = dict(result=res, compile_s=compile_s, frames_per_s=num_envs / float(np.median(times)))
+        res, compile_s, dt = _timed(fn, repeats)
+        out[name] = dict(result=res, compile_s=compile_s, frames_per_s=num_envs / dt)
     (depth, prim_id), ref = out["psljax cull"]["result"], np.asarray(out["mjx.ray vmapped"]["result"])
     kinds = np.asarray(packed.kind[0])
     prim_id = np.asarray(prim_id)
