@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import math
 import time
 
@@ -42,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.files import write_text
 from envs.scene import BOX, CYLINDER, MATERIALS, PackedScene, Scene, pack_scene
 
 T_MIN = 1e-4                                   # m; crossings nearer than this are ignored
@@ -800,12 +802,16 @@ def main(argv=None) -> None:
     if args.bench:
         rows = bench(args.num_envs, args.size, args.methods, (False,) if args.rgb_only else (False, True),
                      args.houses, args.repeats, k=args.k, tile=args.tile, chunk=args.chunk, budget=args.budget)
-        peers = [bench_mjx_peer(args.peer_mjx, size, args.repeats) for size in args.size] if args.peer_mjx else []
-        if args.json:
-            import json
+        peers = []
 
-            with open(args.json, "w") as f:
-                json.dump({"device": jax.devices()[0].device_kind, "rows": rows, "peer_mjx": peers}, f, indent=1)
+        def save():  # after each part, so that a run cut off by its time limit keeps what it measured
+            if args.json:
+                write_text(args.json, json.dumps({"device": jax.devices()[0].device_kind, "rows": rows,
+                                                  "peer_mjx": peers}, indent=1))
+        save()
+        for size in args.size if args.peer_mjx else ():
+            peers.append(bench_mjx_peer(args.peer_mjx, size, args.repeats))
+            save()
     if args.png:
         from envs.scene import generate_house
 
