@@ -29,6 +29,8 @@ def parse_args(argv):
     p.add_argument("--task", choices=tuple(TASKS))
     p.add_argument("--checkpoint", default=None, help="STEP (update number), 'best' (after a sweep) or 'latest' (default)")
     p.add_argument("--episodes", default=None, help="episode dataset file (json.gz)")
+    p.add_argument("--split", choices=("val", "train"), default="val",
+                   help="without --episodes: held-out val houses (default) or the run's own training houses")
     p.add_argument("--goal-mode", choices=GOAL_MODES, default=None, help="text goals: sei (default), text, nearest")
     p.add_argument("--seeds", type=int, default=1, help="repeat with seeds 0..N-1; report mean and std")
     p.add_argument("--num-envs", type=int, default=None, help="episodes per batch (default: all at once)")
@@ -44,9 +46,10 @@ def parse_args(argv):
     if not args.list_tasks and (not args.run or not args.task):
         p.error("--run and --task are required (or --list-tasks)")
     ignored = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--videos", args.videos),
-                                        ("--no-baselines", args.no_baselines)) if given and args.all_checkpoints]
+                                        ("--no-baselines", args.no_baselines),
+                                        ("--split train", args.split != "val")) if given and args.all_checkpoints]
     if ignored:
-        raise ValueError(f"--all-checkpoints runs without videos or baselines: drop {', '.join(ignored)}")
+        raise ValueError(f"--all-checkpoints runs on val without videos or baselines: drop {', '.join(ignored)}")
     return args
 
 
@@ -66,7 +69,7 @@ def main(argv=None):
         print(f"wrote {out['csv']}, {out['png']}; best checkpoint {out['best']['step']} -> {out['best_file']}")
         return out
     report = evaluate.evaluate_run(args.run, args.task, checkpoint=args.checkpoint, videos=args.videos,
-                                   baselines=not args.no_baselines, **common)
+                                   baselines=not args.no_baselines, split=args.split, **common)
     print(report["table"])
     print(f"checkpoint {report['checkpoint']} ({report['env_steps']} env steps), {report['num_episodes']} episodes "
           f"of {report['episodes_file']}; wrote {report['path']}")

@@ -20,6 +20,7 @@ def base_config() -> ConfigDict:
         embed_dim=128,                     # z_O: ResNet -> 128 linear
         encoder_pool="gap",                # gap | spatial (habitat ResNetEncoder compression + flatten)
         spm_product=False,                 # departure: SPM also reads z_S * z_G
+        pointgoal="none",                  # none | oracle (diagnostic) | aux (departure): networks.POINTGOALS
         spm_hidden=(1024,), spm_out=1024,  # SPM output 1024: best of {256, 1024, 2048} (paper ablation)
         action_embed=32, core="lstm", core_hidden=512, core_layers=2,
         dtype="float32",
@@ -52,6 +53,7 @@ def base_config() -> ConfigDict:
         entropy_coef=0.01, value_coef=0.5,
         lr=2.25e-4, adam_eps=1e-5, weight_decay=1e-6, max_grad_norm=0.2,
         normalize_advantages=False,
+        aux_coef=1.0,                      # weight of the pointgoal loss (agent.pointgoal = 'aux')
         truncation="bootstrap",            # time limit: bootstrap from V(s_t) | terminal (habitat)
         updates_per_chunk=10,              # updates per compiled chunk (one host round trip)
     ))

@@ -39,9 +39,10 @@ yaw/pitch is the goal orientation of the reward (ZSON: full rotation; PSL: yaw o
 
 Observations: `rgb` (H, W, 3) uint8 (4x less rollout memory than float32; the renderer's [0, 1]
 floats rounded), `depth` (H, W, 1) float32 metres (z-depth, `max_depth` where nothing is hit),
-`goal` (D,) float32 goal-view embedding, and with `goal_rgb=True` also `goal_rgb` (H, W, 3) uint8,
-the goal view rendered at HFOV 90 (ZSON's goal camera; a second render every step) or, from a
-dataset, its stored goal image.
+`goal` (D,) float32 goal-view embedding, `pointgoal` (3,) float32, the goal point in the
+agent's frame (`pointgoal`; privileged: a diagnostic oracle may read it, an auxiliary loss may
+predict it), and with `goal_rgb=True` also `goal_rgb` (H, W, 3) uint8, the goal view rendered at
+HFOV 90 (ZSON's goal camera; a second render every step) or, from a dataset, its stored goal image.
 """
 from __future__ import annotations
 
@@ -310,6 +311,15 @@ def check_goal_views(goal_views: GoalViews, num_houses: int, num_goals: int) -> 
             raise ValueError(f"goal_views.{name} has non-finite values in valid views")
 
 
+def pointgoal(agent_xy, agent_yaw, goal_xy):
+    """The goal point in the agent's frame, (..., 3) float32: (rho, cos phi, sin phi), rho the
+    straight-line distance (m), phi the bearing from the heading (rad, counter-clockwise):
+    habitat's PointGoalWithGPSCompass sensor in polar form, phi as cos/sin (no wrap at +-pi)."""
+    d = jnp.asarray(goal_xy, jnp.float32) - agent_xy
+    phi = jnp.arctan2(d[..., 1], d[..., 0]) - agent_yaw
+    return jnp.stack([jnp.linalg.norm(d, axis=-1), jnp.cos(phi), jnp.sin(phi)], -1).astype(jnp.float32)
+
+
 def _to_uint8(rgb):
     return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 
@@ -376,7 +386,7 @@ class NavEnv(brax.envs.base.Env):
     @property
     def observation_size(self) -> dict:
         h, w = self.camera.height, self.camera.width
-        size = {"rgb": (h, w, 3), "depth": (h, w, 1), "goal": (self.source.goal_dim,)}
+        size = {"rgb": (h, w, 3), "depth": (h, w, 1), "goal": (self.source.goal_dim,), "pointgoal": (3,)}
         if self.goal_rgb:
             size["goal_rgb"] = (h, w, 3)
         return size
@@ -416,7 +426,8 @@ class NavEnv(brax.envs.base.Env):
         rgb, depth = self._render_batch(ep.house, state.agent_xy, state.agent_yaw, state.camera_pitch,
                                         self.camera.hfov_deg)
         obs = {"rgb": _to_uint8(rgb), "depth": depth[..., None],
-               "goal": self.source.goal_embedding(ep.house, ep.goal, ep.view)}
+               "goal": self.source.goal_embedding(ep.house, ep.goal, ep.view),
+               "pointgoal": pointgoal(state.agent_xy, state.agent_yaw, ep.goal_xy)}
         if self.goal_rgb:
             goal_rgb = self.source.goal_image(ep.goal)
             if goal_rgb is None:

@@ -71,6 +71,7 @@ SCHEMA: dict[str, Rule] = {
                                         "action_embed", "core_hidden", "core_layers")},
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
     "agent.dtype": TEXT, "agent.encoder_pool": TEXT, "agent.spm_product": BOOL,  # their values: networks.AgentConfig
+    "agent.pointgoal": TEXT,
     "clip.name": Rule("a non-empty string", lambda v: isinstance(v, str) and v != ""),
     "clip.pretrained": Rule("a string or None", lambda v: v is None or isinstance(v, str)),
     "clip.seed": integer(0), "clip.dtype": one_of("float32", "bfloat16", "float16"),
@@ -88,7 +89,7 @@ SCHEMA: dict[str, Rule] = {
     "ppo.gamma": number(0, 1, lo_open=True), "ppo.gae_lambda": number(0, 1), "ppo.clip_eps": number(0, lo_open=True),
     "ppo.clip_value_loss": BOOL, "ppo.entropy_coef": number(0), "ppo.value_coef": number(0),
     "ppo.lr": number(0, lo_open=True), "ppo.adam_eps": number(0, lo_open=True), "ppo.weight_decay": number(0),
-    "ppo.max_grad_norm": number(0, lo_open=True), "ppo.normalize_advantages": BOOL,
+    "ppo.max_grad_norm": number(0, lo_open=True), "ppo.normalize_advantages": BOOL, "ppo.aux_coef": number(0),
     "ppo.truncation": one_of(*TRUNCATIONS),
     "augment.enabled": BOOL, "augment.jitter": number(0, 1), "augment.pad": integer(0),
     "support_bank.enabled": BOOL, "support_bank.threshold": number(-1, 1), "support_bank.capacity": POSITIVE,

@@ -42,7 +42,8 @@ def smooth(steps: np.ndarray, values: np.ndarray, window: float, grid: np.ndarra
 
 
 def plot(runs: dict[str, list[dict]], out: str, window: float, title: str = "") -> dict:
-    """One PNG with a panel per PANELS entry; returns {label: {column: last-window mean over seeds}}."""
+    """One PNG with a panel per PANELS entry; returns {label: {column: mean over seeds of each run's
+    last window}} (runs of different lengths each end at their own last step)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -60,7 +61,8 @@ def plot(runs: dict[str, list[dict]], out: str, window: float, title: str = "") 
                 ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=line.get_color(), alpha=0.2)
             ax.set_title(name)
             ax.set_xlabel("env steps")
-            summary[label][col] = float(np.nanmean(curves[:, -1]))
+            own_end = [smooth(m["env_steps"], m[col], window, m["env_steps"][-1:])[0] for m in ms]
+            summary[label][col] = float(np.nanmean(own_end)) * scale  # each run's own last window
     axes[0].legend(fontsize=7)
     if title:
         fig.suptitle(title)

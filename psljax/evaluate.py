@@ -346,22 +346,32 @@ def resolve_checkpoint(run_dir: str, spec, task: str | None = None, goal_mode: s
     return step
 
 
-def default_episodes(run_dir: str, task: str, config) -> str:
-    """The dataset a run is evaluated on when none is given: data/datasets/<kind>/val/val.json.gz if
-    it exists (relative to the working directory), else one generated once into
+EVAL_SPLITS = ("val", "train")  # held-out houses | the run's own training houses (the generalisation gap)
+
+
+def default_episodes(run_dir: str, task: str, config, split: str = "val") -> str:
+    """The dataset a run is evaluated on when none is given. split 'val': data/datasets/<kind>/val/
+    val.json.gz if it exists (relative to the working directory), else one generated once into
     <run>/eval/datasets/<kind>/val.json.gz (DEFAULT_EPISODES episodes in DEFAULT_VAL_HOUSES
-    held-out val houses with the run's room count and geodesic range; scenes/ written beside)."""
+    held-out val houses with the run's room count and geodesic range; scenes/ written beside).
+    split 'train': the same from the run's own training houses (config.env.houses, at most
+    DEFAULT_VAL_HOUSES of them), into <run>/eval/datasets/<kind>/train.json.gz."""
     import os
 
     from envs.scene import house_seeds
     from psljax import experiment
+    from psljax.config_check import parse_houses
+    if split not in EVAL_SPLITS:
+        raise ValueError(f"--split {split!r}: must be one of {EVAL_SPLITS}")
     kind = TASKS[task][0]
     shipped = os.path.join("data", "datasets", kind, "val", "val.json.gz")
-    if os.path.exists(shipped):
+    if split == "val" and os.path.exists(shipped):
         return shipped
-    path = os.path.join(run_dir, "eval", "datasets", kind, "val.json.gz")
+    path = os.path.join(run_dir, "eval", "datasets", kind, f"{split}.json.gz")
     if not os.path.exists(path):
-        scenes = [experiment.make_house(config, s) for s in house_seeds("val", DEFAULT_VAL_HOUSES)]
+        seeds = (house_seeds("val", DEFAULT_VAL_HOUSES) if split == "val"
+                 else parse_houses(config.env.houses)[:DEFAULT_VAL_HOUSES])
+        scenes = [experiment.make_house(config, s) for s in seeds]
         task_cfg = TaskConfig(min_geodesic=float(config.env.min_geodesic), max_geodesic=float(config.env.max_geodesic))
         data = episodes_lib.generate_dataset(kind, scenes, DEFAULT_EPISODES, 0, task_cfg)
         os.makedirs(os.path.join(os.path.dirname(path), "scenes"), exist_ok=True)
@@ -440,7 +450,7 @@ class Prepared(NamedTuple):
 
 
 def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
-            max_steps: int | None = None, cache_dir: str = ".cache") -> Prepared:
+            max_steps: int | None = None, cache_dir: str = ".cache", split: str = "val") -> Prepared:
     """Load, validate and build a task's evaluation on a run (errors name the file / episode /
     field; nothing of the rollout is compiled)."""
     import os
@@ -451,7 +461,7 @@ def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal
         raise ValueError(f"task {task} needs a text goal, but the run's VLM {run.clip.model_id!r} has no text tower")
     if "goal_rgb" in run.agent_cfg.inputs and TASKS[task][1] == "text":
         raise ValueError(f"agent.kind = {run.agent_cfg.kind!r} reads a goal image: it cannot serve the text task {task}")
-    path = episodes_path or default_episodes(run.run_dir, task, run.config)
+    path = episodes_path or default_episodes(run.run_dir, task, run.config, split)
     eps = episodes_lib.load_episodes(path)
     if not eps:
         raise ValueError(f"{path}: no episodes")
@@ -535,10 +545,12 @@ def run_methods(prep: Prepared, methods: dict, *, seeds: int = 1, num_envs: int 
 def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path: str | None = None,
                  goal_mode: str | None = None, seeds: int = 1, num_envs: int | None = None,
                  deterministic: bool = False, max_steps: int | None = None, videos: int = 0,
-                 baselines: bool = True, cache_dir: str = ".cache", progress: bool = True) -> dict:
+                 baselines: bool = True, cache_dir: str = ".cache", progress: bool = True,
+                 split: str = "val") -> dict:
     """`python eval.py`: evaluate a run's checkpoint on a task (and the random / forward-only
     reference rows on the same episodes); writes <run>/eval/<task>-<goal_mode>.json (summary and
-    per-episode metrics), .episodes.jsonl and `videos` mp4/gif files. Every argument is checked
+    per-episode metrics; <task>-<goal_mode>-train.json for split 'train', see `default_episodes`),
+    .episodes.jsonl and `videos` mp4/gif files. Every argument is checked
     before any file is touched, and each report replaces the previous one whole (temp file and
     rename). Returns the report."""
     import json
@@ -547,13 +559,17 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     from envs.files import check_writable, write_text
     goal_mode = check_task(task, goal_mode)
     check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps, videos=videos)
+    if split not in EVAL_SPLITS:
+        raise ValueError(f"--split {split!r}: must be one of {EVAL_SPLITS}")
+    if split != "val" and episodes_path:
+        raise ValueError(f"--split {split} picks the generated episodes of the run's own houses: drop it or --episodes")
     step = resolve_checkpoint(run_dir, checkpoint, task, goal_mode)
     out_dir = os.path.join(run_dir, "eval")
     check_writable(out_dir)  # a read-only run folder is found before anything is loaded or compiled
     run = policy_lib.load_policy(run_dir, step)
     prep = prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
-                   cache_dir=cache_dir)
-    stem = os.path.join(out_dir, f"{task}-{goal_mode}")
+                   cache_dir=cache_dir, split=split)
+    stem = os.path.join(out_dir, f"{task}-{goal_mode}" + ("" if split == "val" else f"-{split}"))
     name = str(run.agent_cfg.kind)
     methods = {name: (run.policy, run.params)}
     if baselines:
@@ -562,7 +578,7 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
                                      jsonl_path=stem + ".episodes.jsonl", progress=progress)
     per_episode = [row for (m, seed), r in results.items()
                    for row in _episode_rows(m, seed, prep, np.arange(prep.dataset.num_episodes), r.metrics)]
-    report = {"task": task, "goal_mode": goal_mode, "run": run_dir, "checkpoint": step, "env_steps": run.env_steps,
+    report = {"task": task, "goal_mode": goal_mode, "split": split, "run": run_dir, "checkpoint": step, "env_steps": run.env_steps,
               "episodes_file": prep.episodes_path, "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
               "deterministic": deterministic, "max_steps": prep.settings.max_steps,
               "success_distance": success_distance(task), "units": "success, spl, soft_spl in percent; "

@@ -118,6 +118,13 @@ def sobel(rgb: jax.Array) -> jax.Array:
 
 
 ENCODER_POOLS = ("gap", "spatial")
+# Privileged goal position (NavEnv obs["pointgoal"]: rho, cos phi, sin phi), training-time only:
+#   none    not read;
+#   oracle  the core also reads it (habitat PointNav's GPS+compass): a diagnostic of the learner,
+#           never a navigator;
+#   aux     a linear head on the core output predicts it, trained with ppo.aux_coef * MSE (a
+#           departure, after the auxiliary tasks of Ye et al. 2020); the policy never reads it.
+POINTGOALS = ("none", "oracle", "aux")
 SPATIAL_FEATURES = 2048   # habitat-baselines ResNetEncoder: the compressed map holds about 2048 values
 
 
@@ -208,6 +215,7 @@ class AgentConfig:
     spm_hidden: tuple = (1024,)
     spm_out: int = 1024             # z_SP; paper ablation best of {256, 1024, 2048}
     spm_product: bool = False       # departure: SPM also reads z_S * z_G (a linear layer can then sum it to the cosine)
+    pointgoal: str = "none"         # POINTGOALS
     action_embed: int = 32
     core: str = "lstm"
     core_hidden: int = 512
@@ -219,6 +227,7 @@ class AgentConfig:
             ("kind", self.kind in AGENT_KINDS, f"one of {AGENT_KINDS}"),
             ("encoder", self.encoder in RESNETS, f"one of {tuple(RESNETS)}"),
             ("encoder_pool", self.encoder_pool in ENCODER_POOLS, f"one of {ENCODER_POOLS}"),
+            ("pointgoal", self.pointgoal in POINTGOALS, f"one of {POINTGOALS}"),
             ("core", self.core in ("lstm", "gru"), "'lstm' or 'gru'"),
             ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
             ("encoder_width", self.encoder_width % self.encoder_groups == 0,
@@ -232,7 +241,7 @@ class AgentConfig:
 
     @property
     def inputs(self) -> tuple:
-        return KIND_INPUTS[self.kind]
+        return KIND_INPUTS[self.kind] + (("pointgoal",) if self.pointgoal != "none" else ())
 
 
 def agent_config(cfg) -> AgentConfig:
@@ -255,6 +264,8 @@ class NavAgent(nn.Module):
       z_s (T, B, D) frozen CLIP embedding of rgb   (psl, semantic_only)
       goal (T, B, D) CLIP goal embedding           (psl, zson, semantic_only)
       goal_rgb (T, B, H, W, 3) goal image          (layout_only)
+      pointgoal (T, B, 3) privileged goal position (agent.pointgoal 'oracle' reads it; 'aux' sows
+        its prediction (T, B, 3) as intermediates['pointgoal'] when that collection is mutable)
       prev_action (T, B) int32, first (T, B) bool (obs_t starts an episode: state and prev action
       are reset; the start token N_ACTIONS stands for "no previous action")
     returns (carry, logits (T, B, N_ACTIONS) float32, value (T, B) float32).
@@ -286,6 +297,8 @@ class NavAgent(nn.Module):
         else:
             feats = [self._encoder("encoder")(sobel(flat(obs["rgb"]))),
                      self._encoder("goal_encoder")(sobel(flat(obs["goal_rgb"])))]
+        if c.pointgoal == "oracle":
+            feats.append(flat(obs["pointgoal"]))
         prev = jnp.where(first, N_ACTIONS, obs["prev_action"])
         feats.append(nn.Embed(N_ACTIONS + 1, c.action_embed, name="prev_action")(flat(prev)))
         x = jnp.concatenate([f.astype(jnp.float32) for f in feats], -1).reshape(t, b, -1)
@@ -294,6 +307,8 @@ class NavAgent(nn.Module):
         carry, s = core(carry, (x, first))
         logits = nn.Dense(N_ACTIONS, kernel_init=nn.initializers.orthogonal(0.01), name="actor")(s)
         value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="critic")(s)[..., 0]
+        if c.pointgoal == "aux":
+            self.sow("intermediates", "pointgoal", nn.Dense(3, name="pointgoal_head")(s))
         return carry, logits, value
 
     def initial_carry(self, batch: int):
@@ -304,7 +319,8 @@ class NavAgent(nn.Module):
 def dummy_obs(cfg: AgentConfig, batch: int, image_hw: tuple, goal_dim: int, clip_dim: int) -> dict:
     """Zero inputs of the right shapes (T = 1) for `NavAgent.init`."""
     obs = {"prev_action": jnp.zeros((1, batch), jnp.int32), "first": jnp.ones((1, batch), bool)}
-    shapes = {"rgb": image_hw + (3,), "goal_rgb": image_hw + (3,), "goal": (goal_dim,), "z_s": (clip_dim,)}
+    shapes = {"rgb": image_hw + (3,), "goal_rgb": image_hw + (3,), "goal": (goal_dim,), "z_s": (clip_dim,),
+              "pointgoal": (3,)}
     for k in cfg.inputs:
         obs[k] = jnp.zeros((1, batch) + shapes[k], jnp.float32)
     return obs

@@ -54,7 +54,7 @@ class Policy(NamedTuple):
 
 def env_inputs(agent_cfg: networks.AgentConfig) -> tuple:
     """The env observation keys an agent reads (z_s is computed from 'rgb')."""
-    return tuple(k for k in ("rgb", "goal", "goal_rgb") if k in agent_cfg.inputs)
+    return tuple(k for k in ("rgb", "goal", "goal_rgb", "pointgoal") if k in agent_cfg.inputs)
 
 
 def to_float(frames):
@@ -89,7 +89,7 @@ def make_policy(agent_cfg: networks.AgentConfig, clip_fn: Callable | None = None
 
     def inputs(obs, aug_key=None) -> dict:
         x = {"prev_action": obs["prev_action"], "first": obs["first"]}
-        x.update({k: obs[k] for k in ("z_s", "goal") if k in agent_cfg.inputs})
+        x.update({k: obs[k] for k in ("z_s", "goal", "pointgoal") if k in agent_cfg.inputs})
         for k in ("rgb", "goal_rgb"):
             if k in agent_cfg.inputs:
                 x[k] = to_float(obs[k])

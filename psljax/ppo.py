@@ -18,6 +18,7 @@ state at each sequence start taken from the rollout, re-run with the episode-sta
   B_t = V(s_t): NavEnv keeps no terminal observation, so a truncated step's own value stands in
   A_t = delta_t + gamma * lambda * (1 - done_t) * A_{t+1},   R_t = A_t + V(s_t)
   L = -E[min(rho A, clip(rho, 1 +- eps) A)] + c_v * 0.5 E[max((V - R)^2, (V_clip - R)^2)] - c_e H
+    (+ c_aux * `pointgoal_loss` with agent.pointgoal = 'aux')
 with rho = pi/pi_old and V_clip = V_old + clip(V - V_old, +-eps). Advantages are not normalised
 (ZSON). Adam(lr, eps) with L2 weight decay added to the clipped gradient (torch Adam semantics).
 
@@ -88,6 +89,12 @@ def ppo_loss(logits, value, action, old_logp, old_value, advantage, target, clip
         "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
         "clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32)),
     }
+
+
+def pointgoal_loss(predicted, pointgoal):
+    """Auxiliary goal-position loss (agent.pointgoal = 'aux'): E[sum_k (pred_k - pointgoal_k)^2]
+    over (rho m, cos phi, sin phi); predicted, pointgoal (..., 3)."""
+    return jnp.mean(jnp.sum((predicted - pointgoal) ** 2, axis=-1))
 
 
 def minibatch_indices(key, num_envs: int, num_minibatches: int, num_shards: int):
@@ -293,9 +300,16 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         return last, traj, jax.tree.map(jnp.sum, stats)
 
     def loss_fn(params, carry0, mb: Transition, adv, target):
-        _, logits, value = agent.apply(params, policy.inputs(mb.obs, mb.aug_key), carry0)
-        return ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, p.clip_eps,
-                        p.value_coef, p.entropy_coef, p.clip_value_loss)
+        x = policy.inputs(mb.obs, mb.aug_key)
+        if acfg.pointgoal != "aux":
+            _, logits, value = agent.apply(params, x, carry0)
+            return ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, p.clip_eps,
+                            p.value_coef, p.entropy_coef, p.clip_value_loss)
+        (_, logits, value), sown = agent.apply(params, x, carry0, mutable=["intermediates"])
+        loss, aux = ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, p.clip_eps,
+                             p.value_coef, p.entropy_coef, p.clip_value_loss)
+        aux["pointgoal_loss"] = pointgoal_loss(sown["intermediates"]["pointgoal"][0], x["pointgoal"])
+        return loss + p.aux_coef * aux["pointgoal_loss"], aux
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 

@@ -230,6 +230,8 @@ EVAL_ARGS = [
     (["--all-checkpoints", "--goal-mode", "sei"], "--goal-mode sei"),
     (["--all-checkpoints", "--checkpoint", "2"], "drop --checkpoint"),
     (["--all-checkpoints", "--videos", "2"], "drop --videos"),
+    (["--all-checkpoints", "--split", "train"], "drop --split train"),
+    (["--split", "train", "--episodes", "mine.json.gz"], "--split train picks the generated episodes"),
 ]
 
 

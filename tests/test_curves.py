@@ -58,3 +58,14 @@ def test_cli_plots_and_tables(tmp_path, capsys):
     assert "| up | 2 | 200 |" in text and "| flat | 1 | 100 |" in text and "| random | 1 | 100 |" in text
     with pytest.raises(FileNotFoundError, match="no metrics.csv"):
         curves.read_metrics(str(tmp_path))
+
+
+def test_runs_of_different_lengths_each_report_their_own_last_window(tmp_path):
+    """A run that stops early is summarised over its own last window, not the longest run's."""
+    long = _run(tmp_path, "long", np.full(80, 0.2))
+    short = _run(tmp_path, "short", np.linspace(0.0, 0.5, 20))
+    summary = curves.main([long, short, "--labels", "long", "short", "--out", str(tmp_path / "p.png"),
+                           "--window", "2048"])
+    # short: rows at 512 * (17..20) steps lie in its last 2048-step window
+    assert summary["short"]["episode/success"] == pytest.approx(100 * np.linspace(0.0, 0.5, 20)[16:].mean())
+    assert summary["long"]["episode/success"] == pytest.approx(20.0)

@@ -26,6 +26,7 @@ from psljax import checkpoint, experiment, networks, sweep
 from psljax import evaluate as ev
 from psljax import policy as policy_lib
 from psljax import support_bank as sb
+from psljax.config_check import parse_houses
 
 MAX_STEPS = 8
 NUM_ENVS = 3  # 4 episodes: a batch of 3 and a padded one; every rollout here has this shape
@@ -223,6 +224,19 @@ def test_every_task_and_goal_mode_end_to_end(run_dir, data_dir, task, goal_mode)
     lines = open(path.replace(".json", ".episodes.jsonl")).read().splitlines()
     assert len(lines) == 4 * len(methods)
     assert report["table"].splitlines()[2] == "| Method | SR | SPL | SoftSPL | DTG (m) |"
+
+
+def test_train_split_generates_from_the_runs_own_houses(tmp_path):
+    """--split train: a dataset of the run's training houses (config.env.houses), val: held-out
+    val houses; each written once under RUN/eval/datasets/<kind>/."""
+    config = get_config()
+    for split, seeds in (("train", parse_houses(config.env.houses)[:ev.DEFAULT_VAL_HOUSES]),
+                         ("val", house_seeds("val", ev.DEFAULT_VAL_HOUSES))):
+        path = ev.default_episodes(str(tmp_path), "imagenav", config, split)
+        assert path == str(tmp_path / "eval" / "datasets" / "imagenav" / f"{split}.json.gz")
+        houses = {int(e["scene_id"]) for e in episodes.load_episodes(path)}
+        assert houses == set(seeds)  # every house of the split gets episodes
+    assert not set(parse_houses(config.env.houses)) & set(house_seeds("val", ev.DEFAULT_VAL_HOUSES))
 
 
 def test_goal_modes_give_their_embeddings(agent, data_dir, objectnav):

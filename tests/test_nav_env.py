@@ -134,6 +134,32 @@ def test_forward_motion_reward_and_path_length(world, start):
     np.testing.assert_allclose(s2.metrics["collisions"], 2.0 - moved)
 
 
+def _numpy_pointgoal(state):
+    """The goal point in each agent's frame by a rotation matrix (an independent path)."""
+    out = []
+    for i in range(N):
+        yaw = float(state.agent_yaw[i])
+        d = np.asarray(state.episode.goal_xy[i], np.float64) - np.asarray(state.agent_xy[i], np.float64)
+        local = np.array([[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]]) @ d
+        rho = np.linalg.norm(local)
+        out.append([rho, local[0] / rho, local[1] / rho])
+    return np.array(out)
+
+
+def test_pointgoal_is_the_goal_in_the_agent_frame(world, start):
+    """obs['pointgoal'] = (rho, cos phi, sin phi) at reset and after a turn and a step forward;
+    facing the goal point gives phi = 0."""
+    s = start
+    for action in (None, TURN_LEFT, MOVE_FORWARD):
+        s = s if action is None else world["step"](s, _actions(action))
+        assert s.obs["pointgoal"].shape == (N, 3) and s.obs["pointgoal"].dtype == jnp.float32
+        np.testing.assert_allclose(s.obs["pointgoal"], _numpy_pointgoal(s), atol=1e-5)
+    d = np.asarray(start.episode.goal_xy) - np.asarray(start.agent_xy)
+    facing = start.replace(agent_yaw=jnp.asarray(np.arctan2(d[:, 1], d[:, 0]), jnp.float32))
+    s = world["step"](facing, _actions(LOOK_UP))
+    np.testing.assert_allclose(s.obs["pointgoal"][:, 1:], np.tile([1.0, 0.0], (N, 1)), atol=1e-5)
+
+
 def test_look_up_changes_pitch_not_position(world, start):
     s = world["step"](start, _actions(LOOK_UP))
     np.testing.assert_allclose(s.camera_pitch, math.radians(30.0), atol=1e-6)

@@ -21,7 +21,8 @@ def make_obs(cfg, key, t=T, b=B):
     obs = {"prev_action": jax.random.randint(ks[0], (t, b), 0, networks.N_ACTIONS),
            "first": jax.random.bernoulli(ks[1], 0.3, (t, b)).at[0].set(True)}
     full = {"rgb": jax.random.uniform(ks[2], (t, b, HW, HW, 3)), "goal_rgb": jax.random.uniform(ks[3], (t, b, HW, HW, 3)),
-            "goal": jax.random.normal(ks[4], (t, b, D)), "z_s": jax.random.normal(ks[5], (t, b, D))}
+            "goal": jax.random.normal(ks[4], (t, b, D)), "z_s": jax.random.normal(ks[5], (t, b, D)),
+            "pointgoal": jax.random.normal(ks[0], (t, b, 3))}
     obs.update({k: full[k] for k in cfg.inputs})
     return obs
 
@@ -88,6 +89,33 @@ def test_kinds_read_exactly_their_inputs(kind):
     assert ("spm" in names) == (kind == "psl")
     assert ("encoder" in names) == (kind != "semantic_only")
     assert ("goal_encoder" in names) == (kind == "layout_only")
+
+
+@pytest.mark.parametrize("pointgoal", networks.POINTGOALS)
+def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
+    """'oracle': the policy moves with obs['pointgoal']; 'aux': it does not, and a linear head on
+    the core output sows its prediction (T, B, 3); 'none' reads nothing and sows nothing."""
+    cfg = networks.AgentConfig(kind="psl", core="gru", pointgoal=pointgoal, **SMALL)
+    assert ("pointgoal" in cfg.inputs) == (pointgoal != "none")
+    agent = networks.NavAgent(cfg)
+    obs = make_obs(dataclasses.replace(cfg, pointgoal="oracle"), jax.random.key(5))
+    params = networks.init_params(agent, jax.random.key(0), obs, agent.initial_carry(B))
+    assert set(params) == {"params"} and ("pointgoal_head" in params["params"]) == (pointgoal == "aux")
+    (carry, logits, _), sown = agent.apply(params, obs, agent.initial_carry(B), mutable=["intermediates"])
+    moved = agent.apply(params, dict(obs, pointgoal=obs["pointgoal"] + 1.0), agent.initial_carry(B))[1]
+    assert (not np.allclose(moved, logits, atol=1e-6)) == (pointgoal == "oracle")
+    if pointgoal == "aux":
+        # The head reads the core output: the last GRU layer's h_t after step t.
+        head, pred = params["params"]["pointgoal_head"], sown["intermediates"]["pointgoal"][0]
+        assert pred.shape == (T, B, 3)
+        h = agent.initial_carry(B)
+        for t in range(T):
+            h = agent.apply(params, jax.tree.map(lambda a: a[t:t + 1], obs), h)[0]
+            np.testing.assert_allclose(pred[t], h[-1] @ head["kernel"] + head["bias"], atol=1e-5)
+    else:
+        assert "intermediates" not in sown or not sown["intermediates"]
+    with pytest.raises(ValueError, match="agent.pointgoal"):
+        networks.AgentConfig(pointgoal="gps")
 
 
 def test_spm_and_core_shapes_follow_config():

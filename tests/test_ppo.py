@@ -166,3 +166,45 @@ def test_two_devices_give_the_single_device_update(tmp_path):
     res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "moved" in res.stdout
+
+
+def test_pointgoal_aux_loss_adds_to_the_ppo_loss():
+    """agent.pointgoal = 'aux': the loss is PPO's plus ppo.aux_coef * mean_t,b sum_k (pred - pointgoal)^2
+    (a NumPy reference from the sown prediction), and that term trains the head. A ZSON agent
+    on one real house with random goal embeddings (no CLIP, no goal-view store to build)."""
+    from configs.tiny import get_config
+    from envs import episodes
+    from envs.config import CameraConfig
+    from envs.nav_env import ImageNavSampler, NavEnv, build_houses, random_goal_views
+    from envs.scene import generate_house, house_seeds
+    from psljax import networks
+
+    scenes = [generate_house(s, num_rooms=2) for s in house_seeds("train", 1)]
+    space = episodes.build_episode_space(scenes, 4)
+    t, n, d, size = 3, 8, 16, 16
+    env = NavEnv(build_houses(scenes), ImageNavSampler(space, random_goal_views(space, 2, d)),
+                 camera=CameraConfig(height=size, width=size))
+    config = get_config()
+    config.agent.update(kind="zson", pointgoal="aux")
+    rng = np.random.default_rng(0)
+    obs = {"rgb": jnp.asarray(rng.integers(0, 256, (t, n, size, size, 3)), jnp.uint8),
+           "goal": jnp.asarray(rng.standard_normal((t, n, d)), jnp.float32),
+           "pointgoal": jnp.asarray(rng.standard_normal((t, n, 3)), jnp.float32),
+           "prev_action": jnp.asarray(rng.integers(0, 6, (t, n)), jnp.int32), "first": jnp.zeros((t, n), bool)}
+    f = lambda *shape: jnp.asarray(rng.standard_normal(shape), jnp.float32)  # noqa: E731
+    mb = ppo.Transition(obs, None, jnp.asarray(rng.integers(0, 6, (t, n)), jnp.int32), f(t, n) - 2.0, f(t, n),
+                        f(t, n), jnp.zeros((t, n), bool), jnp.zeros((t, n), bool))
+    adv, target = f(t, n), f(t, n)
+    config.ppo.aux_coef = 2.0
+    tr = ppo.make_train(config, env)
+    carry0 = tr.policy.init_carry(n).core
+    x = tr.policy.inputs(obs)
+    params = networks.init_params(tr.policy.agent, jax.random.key(0), x, carry0)
+    (loss, aux), grads = jax.jit(jax.value_and_grad(tr.loss, has_aux=True))(params, carry0, mb, adv, target)
+    (_, logits, value), sown = tr.policy.agent.apply(params, x, carry0, mutable=["intermediates"])
+    want = np.mean(np.sum((np.asarray(sown["intermediates"]["pointgoal"][0]) - np.asarray(obs["pointgoal"])) ** 2, -1))
+    ppo_only, _ = ppo.ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, config.ppo.clip_eps,
+                               config.ppo.value_coef, config.ppo.entropy_coef)
+    np.testing.assert_allclose(float(aux["pointgoal_loss"]), want, rtol=1e-5)
+    np.testing.assert_allclose(float(loss), float(ppo_only) + 2.0 * want, rtol=1e-4)
+    assert np.abs(np.asarray(grads["params"]["pointgoal_head"]["kernel"])).max() > 0
