@@ -2,14 +2,13 @@
 
   python eval.py --run runs/default-20260101-120000 --task objectnav
   python eval.py --run RUN --task instancenav_text --goal-mode text --seeds 3 --videos 4
-  python eval.py --run RUN --task objectnav --all-checkpoints     # sweep; marks the best
-  python eval.py --list-tasks
+  python eval.py --run RUN --task objectnav --all-checkpoints     # sweep; marks the best (or: --list-tasks)
 
 Episodes: --episodes FILE (habitat-style json.gz, `python -m envs.episodes`), else
 data/datasets/<kind>/val/val.json.gz when present, else a small dataset generated once from
-held-out val houses into RUN/eval/datasets/<kind>/. Writes RUN/eval/<task>-<goal_mode>.json
-(per-episode and aggregated metrics, overall and per category) and prints the paper's table;
-the sweep writes RUN/eval/sweep-<task>-<goal_mode>.{csv,png} and best-<task>-<goal_mode>.json.
+val houses (--split train: the run's own) into RUN/eval/datasets/<kind>/. Writes RUN/eval/
+<task>-<goal_mode>[-train].json (per-episode and aggregated metrics, overall and per category) and
+prints the paper's table; the sweep writes RUN/eval/sweep-<task>-<goal_mode>.{csv,png}, best-*.json.
 """
 from __future__ import annotations
 
@@ -29,8 +28,7 @@ def parse_args(argv):
     p.add_argument("--task", choices=tuple(TASKS))
     p.add_argument("--checkpoint", default=None, help="STEP (update number), 'best' (after a sweep) or 'latest' (default)")
     p.add_argument("--episodes", default=None, help="episode dataset file (json.gz)")
-    p.add_argument("--split", choices=("val", "train"), default="val",
-                   help="without --episodes: held-out val houses (default) or the run's own training houses")
+    p.add_argument("--split", choices=("val", "train"), default="val", help="generated episodes' houses")
     p.add_argument("--goal-mode", choices=GOAL_MODES, default=None, help="text goals: sei (default), text, nearest")
     p.add_argument("--seeds", type=int, default=1, help="repeat with seeds 0..N-1; report mean and std")
     p.add_argument("--num-envs", type=int, default=None, help="episodes per batch (default: all at once)")
@@ -46,8 +44,8 @@ def parse_args(argv):
     if not args.list_tasks and (not args.run or not args.task):
         p.error("--run and --task are required (or --list-tasks)")
     ignored = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--videos", args.videos),
-                                        ("--no-baselines", args.no_baselines),
-                                        ("--split train", args.split != "val")) if given and args.all_checkpoints]
+                                        ("--no-baselines", args.no_baselines), ("--split train", args.split != "val"))
+               if given and args.all_checkpoints]
     if ignored:
         raise ValueError(f"--all-checkpoints runs on val without videos or baselines: drop {', '.join(ignored)}")
     return args
@@ -65,14 +63,13 @@ def main(argv=None):
     if args.all_checkpoints:
         from psljax import sweep
         out = sweep.sweep(args.run, args.task, **common)
-        print(out["table"])
-        print(f"wrote {out['csv']}, {out['png']}; best checkpoint {out['best']['step']} -> {out['best_file']}")
+        print(f"{out['table']}\nwrote {out['csv']}, {out['png']}; best checkpoint {out['best']['step']} -> "
+              f"{out['best_file']}")
         return out
     report = evaluate.evaluate_run(args.run, args.task, checkpoint=args.checkpoint, videos=args.videos,
                                    baselines=not args.no_baselines, split=args.split, **common)
-    print(report["table"])
-    print(f"checkpoint {report['checkpoint']} ({report['env_steps']} env steps), {report['num_episodes']} episodes "
-          f"of {report['episodes_file']}; wrote {report['path']}")
+    print(f"{report['table']}\ncheckpoint {report['checkpoint']} ({report['env_steps']} env steps), "
+          f"{report['num_episodes']} episodes of {report['episodes_file']}; wrote {report['path']}")
     for v in report.get("videos", []):
         print(f"video {v}")
     return report
