@@ -383,17 +383,16 @@ def default_episodes(run_dir: str, task: str, config, split: str = "val") -> str
 
 
 def support_bank(run: RunPolicy, cache_dir: str = ".cache"):
-    """The run's support bank: support_bank.npz in the checkpoint folder or the run folder when
-    training saved one, else the bank of the run's goal-view store (the goal views training
-    showed, `support_bank_from_store`, lambda 0.8)."""
+    """The run's support bank: support_bank.npz in the run folder when training saved one, else the
+    bank of the run's goal-view store (the goal views training showed, `support_bank_from_store`,
+    lambda 0.8)."""
     import os
 
     from psljax import experiment
     from psljax import support_bank as sb
-    for path in (os.path.join(run.run_dir, "checkpoints", str(run.step), sb.SUPPORT_BANK_FILE),
-                 os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)):
-        if os.path.exists(path):
-            return sb.load_support_bank(path, clip_id=run.clip.model_id)
+    path = os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)
+    if os.path.exists(path):
+        return sb.load_support_bank(path, clip_id=run.clip.model_id)
     c = run.config
     scenes = [experiment.make_house(c, s) for s in experiment.parse_houses(c.env.houses)]
     space = episodes_lib.build_episode_space(scenes, int(c.env.num_goals), int(c.env.goal_seed),

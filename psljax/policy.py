@@ -11,6 +11,7 @@ and the episode-start flag (kept in the policy's carry), the NavAgent, and sampl
 
 `load_policy(run_dir, step)` restores one from a run folder (train.py's, or a shipped navigator)
 with its params only: neither the optimiser nor the env-state arrays of the checkpoint are read.
+`psljax.export` writes such a shipped folder.
 """
 from __future__ import annotations
 
@@ -229,3 +230,4 @@ def _check_shapes(saved: dict, abstract, where: str) -> None:
             name = "/".join(["params"] + [str(p.key) for p in path])
             raise ValueError(f"{where}: {name} has shape {None if have is None else tuple(have)}, this "
                              f"architecture needs {tuple(leaf.shape)} (a checkpoint of another architecture)")
+

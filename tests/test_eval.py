@@ -372,3 +372,23 @@ def test_bad_tasks_and_datasets_fail_clearly(tmp_path, agent, data_dir):
     shutil.copy(data_dir / "objectnav" / "val.json.gz", lost)
     with pytest.raises(ValueError, match=r"lost/val.json.gz: episode 0: .* scenes \[1000000\] are missing"):
         ev.prepare(agent, "objectnav", episodes_path=str(lost))
+
+
+def test_export_ships_the_policy_alone(tmp_path, run_dir, agent):
+    """psljax.export: a folder eval.py takes, whose policy and support bank equal the run's, with
+    neither the env state nor the optimiser in its checkpoint; an existing folder is refused."""
+    from psljax import export
+    out = export.export_policy(run_dir, str(tmp_path / "ship"), step=2)
+    shipped = policy_lib.load_policy(out)
+    assert shipped.step == 2 and shipped.agent_cfg == agent.agent_cfg
+    for a, b in zip(jax.tree.leaves(shipped.params[0]), jax.tree.leaves(agent.params[0])):
+        np.testing.assert_array_equal(a, b)
+    import orbax.checkpoint as ocp
+    meta = checkpoint.manager(out, keep=1).restore(2, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    assert meta["shapes"] and all(k.startswith("['learner']['params']") for k in meta["shapes"])
+    bank, want = (np.load(os.path.join(d, sb.SUPPORT_BANK_FILE)) for d in (out, run_dir))
+    assert set(bank.files) == set(want.files)
+    for k in want.files:
+        np.testing.assert_array_equal(bank[k], want[k])
+    with pytest.raises(ValueError, match="exists and is not empty"):
+        export.export_policy(run_dir, out)
