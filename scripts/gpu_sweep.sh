@@ -21,7 +21,7 @@ for s in "$@"; do
     env) run env "${T_ENV:-90}" python3 -m envs.bench --num-envs "$N" --size 64 --out "$OUT/env.json" ;;
     clip) run clip 120 python3 -m psljax.clip.bench --json "$OUT/clip.json" ;;
     bank) run bank 60 python3 -m psljax.support_bank --bench --num-bank 100000 --dim 1024 --json "$OUT/bank.json" ;;
-    train) run train "${T_TRAIN:-150}" python3 -m psljax.bench_train --num-envs "$N" --config.env.image_size=64 --json "$OUT/train.json" ;;
-    train_psl) run train_psl "${T_PSL:-150}" python3 -m psljax.bench_train --config configs/psl.py --random-clip --num-envs "${PSL_ENVS:-1024}" --repeats 2 --config.env.houses=train:4 --config.env.num_goals=4 --config.store.num_yaws=4 --config.store.num_keep=2 --config.ppo.updates_per_chunk=2 --json "$OUT/train_psl.json" ;;
+    train) run train "${T_TRAIN:-240}" python3 -m psljax.bench_train --num-envs "$N" --config.env.image_size=64 --json "$OUT/train.json" ;;
+    train_psl) run train_psl "${T_PSL:-240}" python3 -m psljax.bench_train --config configs/psl.py --random-clip --num-envs "${PSL_ENVS:-1024}" --repeats 2 --config.env.houses=train:4 --config.env.num_goals=4 --config.store.num_yaws=4 --config.store.num_keep=2 --config.ppo.updates_per_chunk=2 --json "$OUT/train_psl.json" ;;
   esac
 done
