@@ -503,6 +503,11 @@ class NavEnv(brax.envs.base.Env):
             return self._observe_batch(jax.vmap(self._reset_state)(rngs))
         return self._observe_batch(jax.vmap(self._reset_state)(rngs, starts))
 
+    def observe_batch(self, states: State) -> State:
+        """`states` (leading axis B) with `obs` rendered again from their poses and episodes: obs is
+        a pure function of the rest of the state, so a saved state may leave it out."""
+        return self._observe_batch(states)
+
     def step_batch(self, states: State, actions) -> State:
         """`jax.vmap(step)(states, actions)` with one batched render: the same states, faster when
         the renderer culls per batch (a vmapped `lax.cond` runs both of its branches)."""

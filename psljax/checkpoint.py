@@ -1,6 +1,7 @@
 """Run checkpoints: orbax directories `<run>/checkpoints/<update>/` holding the whole training state
 (params, Adam state, RNG, step counters, every env's state and recurrent state, so a resumed run
-continues exactly), the config JSON beside it, and optional extra arrays (the support bank).
+continues exactly; train.py leaves out the envs' observations, which are rendered again from their
+states on resume: `ppo.Trainer.lean`), the config JSON beside it, and optional extra arrays.
 
 PRNG key arrays are stored as their uint32 key data and wrapped again on restore.
 """

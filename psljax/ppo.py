@@ -5,6 +5,9 @@
   update_chunk(runner, frozen) -> (runner, m)   K = ppo.updates_per_chunk updates (rollout + PPO
                                          epochs) in one jit; m holds per-update metrics (K,)
   train(key, frozen) -> (runner, m)      init + every update, one pure function (jit it whole)
+  lean(runner) / unlean(runner)          the runner without every env's observation (what a
+                                         checkpoint keeps: frames are most of its bytes) and back,
+                                         the observation rendered again from the env state
 `frozen` is the frozen CLIP image tower's params (None for agents without z_s): an argument, not
 a closed-over constant (RN50 would be 400 MB of program constants), never in the optimiser.
 The Python outer loop (train.py) only calls `update_chunk`, logs and checkpoints.
@@ -163,6 +166,8 @@ class Trainer(NamedTuple):
     train: Callable          # pure (key, frozen) -> (Runner, metrics (num_updates,))
     collect: Callable        # pure (params, frozen, Actors, key) -> (Actors, Transition, adv, returns, stats)
     loss: Callable           # pure (params, carry0, Transition, adv, returns) -> (loss, aux)
+    lean: Callable           # pure Runner -> Runner with env_state.obs = {} (module docstring)
+    unlean: Callable         # jitted lean Runner -> Runner, obs rendered again
     steps_per_update: int
     num_updates: int
     shardings: Any
@@ -261,9 +266,11 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     # renderer's batch-wide work list stays on its device.
     step_batch = getattr(env, "step_batch", None) or jax.vmap(env.step)
     reset_batch = getattr(env, "reset_batch", None) or jax.vmap(env.reset)
+    observe_batch = env.observe_batch
     if mesh.size > 1:
-        step_batch, reset_batch = (jax.shard_map(f, mesh=mesh, in_specs=P("data"), out_specs=P("data"),
-                                                 check_vma=False) for f in (step_batch, reset_batch))
+        step_batch, reset_batch, observe_batch = (
+            jax.shard_map(f, mesh=mesh, in_specs=P("data"), out_specs=P("data"), check_vma=False)
+            for f in (step_batch, reset_batch, observe_batch))
 
     def act(params, frozen, actors: Actors, key, aug_key):
         """The policy on the current obs: (action (N,), carry, extras) (`policy_lib.make_policy`)."""
@@ -364,8 +371,17 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     def train(key, frozen):
         return jax.lax.scan(lambda r, _: update(r, frozen), init(key, frozen), None, length=num_updates)
 
+    def lean(runner: Runner) -> Runner:
+        a = runner.actors
+        return runner.replace(actors=a.replace(env_state=a.env_state.replace(obs={})))
+
+    def unlean(runner: Runner) -> Runner:
+        a = runner.actors
+        return runner.replace(actors=a.replace(env_state=observe_batch(a.env_state)))
+
     update_chunk = jax.jit(chunk, in_shardings=(runner_sharding, replicated),
                            out_shardings=(runner_sharding, replicated), donate_argnums=0)
     init_jit = jax.jit(init, out_shardings=runner_sharding)
-    return Trainer(policy, init_jit, update_chunk, train, collect, loss_fn, steps_per_update, num_updates,
-                   runner_sharding)
+    unlean_jit = jax.jit(unlean, in_shardings=(runner_sharding,), out_shardings=runner_sharding)
+    return Trainer(policy, init_jit, update_chunk, train, collect, loss_fn, lean, unlean_jit, steps_per_update,
+                   num_updates, runner_sharding)

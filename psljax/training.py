@@ -54,10 +54,10 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     key = jax.random.key(int(config.seed))
     t_setup, t0 = time.time() - t0, time.time()
     if resume:
-        abstract = jax.eval_shape(trainer.init, key, frozen)
+        abstract = trainer.lean(jax.eval_shape(trainer.init, key, frozen))
         abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract,
                                 _leaf_shardings(abstract, trainer.shardings))
-        runner = checkpoint.restore(checkpoint.manager(run_dir, 1), step, abstract)
+        runner = trainer.unlean(checkpoint.restore(checkpoint.manager(run_dir, 1), step, abstract))
     else:
         runner = trainer.init(key, frozen)
     compiled = trainer.update_chunk.lower(runner, frozen).compile()
@@ -83,8 +83,8 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
 
     def save(r):
         step = int(r.learner.update_step)
-        if mngr.latest_step() != step:
-            checkpoint.save(mngr, step, r, config_json)
+        if mngr.latest_step() != step:  # lean: every env's frame is rendered again on resume
+            checkpoint.save(mngr, step, trainer.lean(r), config_json)
 
     log = RunLog(run_dir, bool(config.log.tensorboard)) if primary else None
     total = int(config.total_steps)

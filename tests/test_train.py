@@ -55,6 +55,11 @@ def test_resume_continues_exactly(tmp_path, cache_dir):
     assert checkpoint.latest_step(str(tmp_path / "split")) == 4
     saved = json.load(open(tmp_path / "split" / "config.json"))
     assert saved["ppo"]["num_envs"] == config.ppo.num_envs
+    # lean checkpoints: every env's state but no frames (rendered again on resume, bit for bit above)
+    import orbax.checkpoint as ocp
+    shapes = checkpoint.manager(str(tmp_path / "split"), 1).restore(
+        2, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]["shapes"]
+    assert any("agent_xy" in k for k in shapes) and not any("obs" in k for k in shapes)
 
 
 def test_bad_resumes_change_nothing(tmp_path, cache_dir):
