@@ -6,10 +6,12 @@ goal views are rendered at its native 64 px), 16 envs; short episodes with near 
 learning shows in the logs. `--config.clip.name=RN50 --config.clip.pretrained=openai` (or a
 checkpoint path) switches to open_clip weights.
 
-It cannot learn ImageNav in its budget. On 200 val episodes (10 held-out 2-room houses, goals 1-3 m
-away) it reaches 6.5 % success (95 % interval 3.5-10.0, seed 0), against 3.0 % for the random
-policy and 0 % for forward-only. The issue 9 target is 40 %. docs/LEARNING.md has the controlled
-runs behind this figure.
+It learns visibly but cannot reach the issue 9 target in its budget. With its one departure, the
+auxiliary goal-position loss (`agent.pointgoal=aux`: a training-only head predicts where the goal
+is; the policy never reads it), it reaches 10.2 % ImageNav success on 200 val episodes (10
+held-out 2-room houses, goals 1-3 m away; 3 training seeds, 95 % interval 7.7-13.0), and its
+training success climbs to 20 % in the last 30k steps. Without the loss: 5.5 % (3.5-7.7). Random
+policy 3.0 %, forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind this.
 """
 from configs.base import base_config
 
@@ -19,7 +21,7 @@ def get_config():
     c.name = "default"
     c.total_steps = 150_000
     c.agent.update(encoder="resnet9", encoder_width=8, encoder_groups=4, encoder_size=32,
-                   spm_hidden=(128,), spm_out=128, core_hidden=128, core_layers=1)
+                   spm_hidden=(128,), spm_out=128, core_hidden=128, core_layers=1, pointgoal="aux")
     c.clip.update(name="psljax/world-small", pretrained=None)
     c.env.update(houses="train:4", num_rooms=2, num_goals=8, image_size=32, max_steps=64,
                  min_geodesic=1.0, max_geodesic=3.0)

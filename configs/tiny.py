@@ -1,6 +1,6 @@
 """The smallest recipe that runs end to end (tests, smoke runs): one 2-room house, 16 px frames,
 a miniature encoder, the miniature random-weight 'tiny-vit' CLIP (fast to compile; no semantics), a
-1-layer GRU, 8 envs, near goals and short episodes."""
+1-layer GRU without the default's auxiliary loss, 8 envs, near goals and short episodes."""
 from configs.default import get_config as default_config
 
 
@@ -9,7 +9,7 @@ def get_config():
     c.name = "tiny"
     c.total_steps = 1024
     c.agent.update(encoder_width=8, encoder_groups=4, encoder_size=16, spm_hidden=(32,), spm_out=32,
-                   core="gru", core_hidden=64, core_layers=1)
+                   core="gru", core_hidden=64, core_layers=1, pointgoal="none")
     c.clip.update(name="tiny-vit", pretrained=None)
     c.env.update(houses="train:1", num_rooms=2, num_goals=8, image_size=16, max_steps=32, max_geodesic=2.5)
     c.store.update(image_size=32)
