@@ -220,7 +220,8 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
       auto-resets at episode end (brax convention: `reward`, `done`, `metrics` of the finished
       episode, `obs` of the new one) and sets info['truncation'] at the time limit. NavEnv keeps
       no terminal observation, so a truncated step bootstraps from V(s_t), the value of its own
-      observation, in place of V(s_{t+1}).
+      observation, in place of V(s_{t+1}). `observe_batch(states)` renders a batch's obs again
+      (`Trainer.unlean`, for checkpoints saved without frames).
     clip_fn(frozen, rgb (B, H, W, 3) float in [0, 1]) -> (B, D): the frozen CLIP image tower, for
       agent kinds that read z_s (computed once in the rollout, stored, never differentiated).
       The agent acts through `psljax.policy.make_policy`, the evaluator's policy, with the
