@@ -349,6 +349,12 @@ def resolve_checkpoint(run_dir: str, spec, task: str | None = None, goal_mode: s
 EVAL_SPLITS = ("val", "train")  # held-out houses | the run's own training houses (the generalisation gap)
 
 
+def check_split(split: str) -> str:
+    if split not in EVAL_SPLITS:
+        raise ValueError(f"--split {split!r}: must be one of {EVAL_SPLITS}")
+    return split
+
+
 def default_episodes(run_dir: str, task: str, config, split: str = "val") -> str:
     """The dataset a run is evaluated on when none is given. split 'val': data/datasets/<kind>/val/
     val.json.gz if it exists (relative to the working directory), else one generated once into
@@ -361,8 +367,7 @@ def default_episodes(run_dir: str, task: str, config, split: str = "val") -> str
     from envs.scene import house_seeds
     from psljax import experiment
     from psljax.config_check import parse_houses
-    if split not in EVAL_SPLITS:
-        raise ValueError(f"--split {split!r}: must be one of {EVAL_SPLITS}")
+    check_split(split)
     kind = TASKS[task][0]
     shipped = os.path.join("data", "datasets", kind, "val", "val.json.gz")
     if split == "val" and os.path.exists(shipped):
@@ -549,18 +554,16 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     """`python eval.py`: evaluate a run's checkpoint on a task (and the random / forward-only
     reference rows on the same episodes); writes <run>/eval/<task>-<goal_mode>.json (summary and
     per-episode metrics; <task>-<goal_mode>-train.json for split 'train', see `default_episodes`),
-    .episodes.jsonl and `videos` mp4/gif files. Every argument is checked
-    before any file is touched, and each report replaces the previous one whole (temp file and
-    rename). Returns the report."""
+    .episodes.jsonl and `videos` mp4/gif files. Every argument is checked before any file is
+    touched, and each report replaces the previous one whole (temp file and rename). Returns the
+    report."""
     import json
     import os
 
     from envs.files import check_writable, write_text
     goal_mode = check_task(task, goal_mode)
     check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps, videos=videos)
-    if split not in EVAL_SPLITS:
-        raise ValueError(f"--split {split!r}: must be one of {EVAL_SPLITS}")
-    if split != "val" and episodes_path:
+    if check_split(split) != "val" and episodes_path:
         raise ValueError(f"--split {split} picks the generated episodes of the run's own houses: drop it or --episodes")
     step = resolve_checkpoint(run_dir, checkpoint, task, goal_mode)
     out_dir = os.path.join(run_dir, "eval")
@@ -577,8 +580,9 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
                                      jsonl_path=stem + ".episodes.jsonl", progress=progress)
     per_episode = [row for (m, seed), r in results.items()
                    for row in _episode_rows(m, seed, prep, np.arange(prep.dataset.num_episodes), r.metrics)]
-    report = {"task": task, "goal_mode": goal_mode, "split": split, "run": run_dir, "checkpoint": step, "env_steps": run.env_steps,
-              "episodes_file": prep.episodes_path, "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
+    report = {"task": task, "goal_mode": goal_mode, "split": split, "run": run_dir, "checkpoint": step,
+              "env_steps": run.env_steps, "episodes_file": prep.episodes_path,
+              "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
               "deterministic": deterministic, "max_steps": prep.settings.max_steps,
               "success_distance": success_distance(task), "units": "success, spl, soft_spl in percent; "
               "distance_to_goal in m; num_steps in actions; each value mean and std over seeds",

@@ -230,4 +230,3 @@ def _check_shapes(saved: dict, abstract, where: str) -> None:
             name = "/".join(["params"] + [str(p.key) for p in path])
             raise ValueError(f"{where}: {name} has shape {None if have is None else tuple(have)}, this "
                              f"architecture needs {tuple(leaf.shape)} (a checkpoint of another architecture)")
-

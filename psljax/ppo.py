@@ -309,15 +309,13 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
 
     def loss_fn(params, carry0, mb: Transition, adv, target):
         x = policy.inputs(mb.obs, mb.aug_key)
-        if acfg.pointgoal != "aux":
-            _, logits, value = agent.apply(params, x, carry0)
-            return ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, p.clip_eps,
-                            p.value_coef, p.entropy_coef, p.clip_value_loss)
         (_, logits, value), sown = agent.apply(params, x, carry0, mutable=["intermediates"])
         loss, aux = ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, p.clip_eps,
                              p.value_coef, p.entropy_coef, p.clip_value_loss)
-        aux["pointgoal_loss"] = pointgoal_loss(sown["intermediates"]["pointgoal"][0], x["pointgoal"])
-        return loss + p.aux_coef * aux["pointgoal_loss"], aux
+        if acfg.pointgoal == "aux":
+            aux["pointgoal_loss"] = pointgoal_loss(sown["intermediates"]["pointgoal"][0], x["pointgoal"])
+            loss = loss + p.aux_coef * aux["pointgoal_loss"]
+        return loss, aux
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 

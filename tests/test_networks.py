@@ -17,12 +17,12 @@ SMALL = dict(encoder_width=8, encoder_groups=4, encoder_size=16, embed_dim=16, s
 
 
 def make_obs(cfg, key, t=T, b=B):
-    ks = jax.random.split(key, 6)
+    ks = jax.random.split(key, 7)
     obs = {"prev_action": jax.random.randint(ks[0], (t, b), 0, networks.N_ACTIONS),
            "first": jax.random.bernoulli(ks[1], 0.3, (t, b)).at[0].set(True)}
     full = {"rgb": jax.random.uniform(ks[2], (t, b, HW, HW, 3)), "goal_rgb": jax.random.uniform(ks[3], (t, b, HW, HW, 3)),
             "goal": jax.random.normal(ks[4], (t, b, D)), "z_s": jax.random.normal(ks[5], (t, b, D)),
-            "pointgoal": jax.random.normal(ks[0], (t, b, 3))}
+            "pointgoal": jax.random.normal(ks[6], (t, b, 3))}
     obs.update({k: full[k] for k in cfg.inputs})
     return obs
 
