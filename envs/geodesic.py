@@ -131,9 +131,10 @@ def cell_centers(grid_shape: tuple[int, int], origin, cell: float) -> np.ndarray
 
 
 def occupancy_grid(scene: Scene, cell: float = GRID_CELL, inflate: float = AgentConfig.radius + AgentConfig.clearance,
-                   agent_height: float = AgentConfig.height, chunk: int = 64) -> Grid:
+                   agent_height: float = AgentConfig.height) -> Grid:
     """Rasterise the navigable floor of `scene` (see module docstring); the grid covers
-    `scene.bounds` with cells of `cell` metres. `chunk` footprints are tested at a time."""
+    `scene.bounds` with cells of `cell` metres. Each footprint is tested only on the cells within
+    its reach (half-diagonal + inflate + one cell)."""
     if not scene.rooms:
         raise ValueError(f"scene {scene.seed}: no rooms, nothing is navigable")
     if cell <= 0 or inflate < 0:
@@ -146,8 +147,12 @@ def occupancy_grid(scene: Scene, cell: float = GRID_CELL, inflate: float = Agent
     free = ((pts[..., None, 0] >= rects[:, 0]) & (pts[..., None, 0] <= rects[:, 2])
             & (pts[..., None, 1] >= rects[:, 1]) & (pts[..., None, 1] <= rects[:, 3])).any(-1)
     boxes, _ = footprint_boxes(scene, agent_height)
-    for i in range(0, len(boxes), chunk):
-        free &= (rect_distance(pts, boxes[i:i + chunk]) >= inflate).all(-1)
+    for box in boxes:  # only the cells within reach of each footprint can be blocked by it
+        reach = np.hypot(box[2], box[3]) + inflate + cell
+        (i0, j0), (i1, j1) = (np.clip(world_to_cell_np(Grid(free, origin, cell), box[:2] + sign * reach)
+                                      + (sign > 0), 0, shape) for sign in (-1, 1))
+        window = pts[i0:i1, j0:j1]
+        free[i0:i1, j0:j1] &= rect_distance(window, box[None])[..., 0] >= inflate
     return Grid(free=free, origin=origin.astype(np.float32), cell=float(cell))
 
 

@@ -139,3 +139,27 @@ def frozen_params(experiment: Experiment, config):
     """The frozen tower's params the trainer passes through (None when the agent reads no z_s)."""
     from psljax.networks import agent_config
     return experiment.clip.params["image"] if "z_s" in agent_config(config.agent).inputs else None
+
+
+def _main(argv=None) -> None:
+    """`python -m psljax.experiment --config=FILE [--config.<key>=<value> ...]`: build (or finish)
+    the recipe's goal-view store under --cache-dir, host work only, and print its path. For GPU
+    runs whose store is built on a CPU beforehand and carried along."""
+    import argparse
+    import sys
+
+    from psljax import recipes
+
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(prog="python -m psljax.experiment", description=_main.__doc__.split("\n")[0])
+    p.add_argument("--config", default=recipes.DEFAULT_CONFIG)
+    p.add_argument("--cache-dir", default=".cache")
+    args = p.parse_args([a for a in argv if not a.startswith("--config.")])
+    config = recipes.apply_overrides(recipes.load_config_file(args.config),
+                                     [a for a in argv if a.startswith("--config.")])
+    ex = build(config, args.cache_dir)
+    print(f"{len(ex.house_seeds)} houses, goal-view store {ex.store.embeddings.shape} under {args.cache_dir}")
+
+
+if __name__ == "__main__":
+    _main()

@@ -342,6 +342,9 @@ def base_yaws(house_seed: int, num_goals: int) -> np.ndarray:
     return np.random.default_rng([0x605E, int(house_seed)]).uniform(-np.pi, np.pi, num_goals).astype(np.float32)
 
 
+PRIMITIVE_BUCKET = 64  # houses are padded to a multiple of this many primitives for rendering
+
+
 def build_house_store(scene, goal_xy, embed: Callable, text_emb, settings: StoreSettings,
                       batch_size: int = 64) -> GoalViewStore:
     """The store of one house (S = 1): every candidate view at every goal of goal_xy (G, 2) m,
@@ -357,7 +360,8 @@ def build_house_store(scene, goal_xy, embed: Callable, text_emb, settings: Store
                                np.full(yaw.shape + (1,), settings.camera_height, np.float32)], -1)
     flat_pos, flat_yaw, flat_pitch = position.reshape(-1, 3), yaw.reshape(-1), pitch.reshape(-1)
     n = len(flat_yaw)
-    packed = jax.tree.map(jnp.asarray, stack_scenes([scene]))
+    budget = -(-len(scene.primitives) // PRIMITIVE_BUCKET) * PRIMITIVE_BUCKET  # few shapes: few compiles
+    packed = jax.tree.map(jnp.asarray, stack_scenes([scene], budget))
     chunks = []
     for start in range(0, n, batch_size):
         sel = np.minimum(np.arange(start, start + batch_size), n - 1)  # pad the last batch: one compile

@@ -66,7 +66,7 @@ def _parse_value(text: str, current, key: str):
             return False
         raise ValueError(f"--config.{key}={text}: expected true or false")
     if isinstance(current, str):
-        return text
+        return None if text == "None" else text  # e.g. clip.pretrained=None: random weights
     try:
         value = ast.literal_eval(text)
     except (ValueError, SyntaxError) as err:

@@ -154,6 +154,25 @@ def test_occupancy_matches_per_cell_loop(scene, grid):
     assert grid.free[door[0], door[1]] and not grid.free[sofa[0], sofa[1]]
 
 
+@pytest.mark.parametrize("seed", [3, 17])
+def test_occupancy_windows_match_the_dense_test_in_generated_houses(seed):
+    """occupancy_grid tests each footprint only near itself; the dense test of every cell against
+    every footprint (the module's own point-rectangle distance, no windows) must agree exactly."""
+    from envs.scene import generate_house
+    house = generate_house(seed)  # 3-6 rooms, 0.05 m cells
+    grid = geodesic.occupancy_grid(house)
+    boxes, _ = geodesic.footprint_boxes(house)
+    pts = geodesic.cell_centers(grid.shape, grid.origin.astype(np.float64), grid.cell)
+    rects = np.array([r.rect for r in house.rooms])
+    in_room = ((pts[..., None, 0] >= rects[:, 0]) & (pts[..., None, 0] <= rects[:, 2])
+               & (pts[..., None, 1] >= rects[:, 1]) & (pts[..., None, 1] <= rects[:, 3])).any(-1)
+    clear = np.ones(grid.shape, bool)
+    for b in boxes:
+        clear &= geodesic.rect_distance(pts, b[None])[..., 0] >= 0.18 + 0.01
+    np.testing.assert_array_equal(grid.free, in_room & clear)
+    assert 0.2 < grid.free.mean() < 0.9
+
+
 def test_origin_is_the_centre_of_cell_zero(grid):
     assert grid.origin == pytest.approx([0.05, 0.05])
     assert geodesic.cell_to_world(grid, np.array([2, 3])) == pytest.approx([0.35, 0.25])

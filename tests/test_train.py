@@ -116,9 +116,11 @@ def test_training_beats_a_random_policy(tmp_path, cache_dir):
 
 def test_cli_overrides_and_variants():
     args, overrides = train.parse_args(["--config=configs/psl.py:spm_gvs", "--config.ppo.num_envs=512",
-                                        "--config.store.pitches_deg=(0, 30)", "--config.augment.enabled=false"])
+                                        "--config.store.pitches_deg=(0, 30)", "--config.augment.enabled=false",
+                                        "--config.clip.pretrained=None"])
     config, run_dir = train.resolve_config(args, overrides)
     assert config.ppo.num_envs == 512 and config.store.pitches_deg == (0, 30) and config.augment.enabled is False
+    assert config.clip.pretrained is None  # random weights, as bench_train's --random-clip
     assert config.name == "psl-spm_gvs" and config.agent.kind == "psl" and config.env.reward_type == "zson"
     assert os.path.basename(run_dir).startswith("psl-spm_gvs-")
     with pytest.raises(ValueError, match="unknown config key 'ppo.num_env'; did you mean 'ppo.num_envs'"):
@@ -187,3 +189,16 @@ def test_ctrl_c_writes_a_final_checkpoint(tmp_path, cache_dir):
     logged = logged_rows(run_dir)
     assert logged >= 2
     assert checkpoint.latest_step(run_dir) >= logged
+
+
+def test_store_prebuild_cli_builds_what_training_reuses(tmp_path, capsys):
+    """`python -m psljax.experiment --config=...` builds the recipe's store on the host (for a GPU
+    run that carries it); a later build of the same recipe reuses the file as it is."""
+    experiment._main(["--config=configs/tiny.py", "--config.env.num_goals=4", f"--cache-dir={tmp_path}"])
+    assert "1 houses, goal-view store (1, 4, 4, 32)" in capsys.readouterr().out
+    (path,) = glob.glob(str(tmp_path / "store-*.npz"))
+    stamp = os.stat(path).st_mtime_ns
+    config = get_config()
+    config.env.num_goals = 4
+    ex = experiment.build(config, str(tmp_path))
+    assert os.stat(path).st_mtime_ns == stamp and ex.store.embeddings.shape == (1, 4, 4, 32)

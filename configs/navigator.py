@@ -1,0 +1,23 @@
+"""The GPU navigator (issue 9): the default's light agent and the shipped `psljax/world-small` VLM,
+sized for one H100. 64 px frames, 3- to 6-room houses (drawn per house), many training houses with
+16 goals each, goals 1-5 m away, 1024 envs.
+
+Train it in chained runs of under 9 minutes, each resuming the last one's lean checkpoint
+(`scripts/gpu_train.sh`). Build its goal-view store on a CPU first (`python -m psljax.experiment
+--config=configs/navigator.py`, about 10 minutes on 2 cores) and carry it along with the slim
+wheels (`scripts/slim_wheels.sh`). docs/NAVIGATOR_MODEL_CARD.md has the measured results.
+"""
+from configs.default import get_config as default_config
+
+
+def get_config():
+    c = default_config()
+    c.name = "navigator"
+    c.total_steps = 500_000_000            # stopped by time: chained runs resume from the last checkpoint
+    c.agent.update(encoder_size=64, encoder_width=16, spm_hidden=(256,), spm_out=256, core_hidden=256)
+    c.env.update(houses="train:512", num_rooms=0, num_goals=16, image_size=64, max_steps=160,
+                 min_geodesic=1.0, max_geodesic=5.0)
+    c.ppo.update(num_envs=1024, rollout_len=32, epochs=2, num_minibatches=4, lr=5e-4, updates_per_chunk=10)
+    c.support_bank.capacity = 20_000       # <= 10 MB, so the shipped folder stays under 20 MB
+    c.log.update(checkpoint_every=4_000_000, keep_checkpoints=1)
+    return c

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Chained training on the device tool: train for T seconds, stop with SIGINT (train.py then ends
+# after the chunk in flight, with a checkpoint), and pack the run folder into $OUT as
+# run.tar.part-* (15 MiB pieces: the tool returns files of at most 16 MiB). Unpack here with
+# `cat run.tar.part-* | tar -x -C runs`, carry runs/<run> (with --resume) into the next call.
+# Usage: T=500 bash scripts/gpu_train.sh new NAME train.py-args...   # runs/NAME-<stamp>
+#        T=500 bash scripts/gpu_train.sh runs/NAME-<stamp> [--config.<key>=<value> ...]
+set -u
+source "$(dirname "$0")/gpu_env.sh"
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+if [ "$1" = new ]; then
+  name=$2; shift 2
+  timeout -s INT -k 90 "${T:-500}" python3 train.py --workdir runs --name "$name" --no-progress "$@"
+  run=$(ls -d runs/"$name"-* | tail -1)
+else
+  run=$1; shift
+  timeout -s INT -k 90 "${T:-500}" python3 train.py --resume "$run" --no-progress "$@"
+fi
+echo "rc=$? run=$run"; tail -3 "$run/metrics.csv"
+tar -C runs -cf - "$(basename "$run")" | split -b 15M - "$OUT/run.tar.part-"
+ls -la "$OUT"
