@@ -1,7 +1,7 @@
 """Run checkpoints: orbax directories `<run>/checkpoints/<update>/` holding the whole training state
 (params, Adam state, RNG, step counters, every env's state and recurrent state, so a resumed run
 continues exactly; train.py leaves out the envs' observations, which are rendered again from their
-states on resume: `ppo.Trainer.lean`), the config JSON beside it, and optional extra arrays.
+states on resume: `ppo.Trainer.lean`) and the config JSON beside it.
 
 PRNG key arrays are stored as their uint32 key data and wrapped again on restore.
 """
@@ -12,7 +12,6 @@ import os
 from typing import Any
 
 import jax
-import numpy as np
 import orbax.checkpoint as ocp
 
 # Config sections whose change makes a checkpoint unusable (architecture, batch layout, world).
@@ -73,17 +72,15 @@ def manager(run_dir: str, keep: int) -> ocp.CheckpointManager:
     return _Manager(
         os.path.abspath(os.path.join(run_dir, "checkpoints")),
         options=ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=False),
-        item_names=("state", "meta", "extra"))
+        item_names=("state", "meta"))
 
 
-def save(mngr: ocp.CheckpointManager, step: int, state: Any, config_json: str, extra: dict | None = None) -> None:
-    """Write checkpoint `step`: state (any pytree; keys as data), the config, extra arrays."""
+def save(mngr: ocp.CheckpointManager, step: int, state: Any, config_json: str) -> None:
+    """Write checkpoint `step`: state (any pytree; keys as data) and the config."""
     data = _keys_to_data(state)
     items = {"state": ocp.args.StandardSave(data),
              "meta": ocp.args.JsonSave({"config": json.loads(config_json), "step": int(step),
                                         "shapes": _shapes(data)})}
-    if extra:
-        items["extra"] = ocp.args.StandardSave({k: np.asarray(v) for k, v in extra.items()})
     mngr.save(int(step), args=ocp.args.Composite(**items))
     mngr.wait_until_finished()
 
@@ -139,7 +136,7 @@ def check_compatible(run_dir: str, wanted_config: dict, step: int | None = None)
     return step
 
 
-def restore(mngr: ocp.CheckpointManager, step: int, abstract_state: Any, with_extra: bool = False):
+def restore(mngr: ocp.CheckpointManager, step: int, abstract_state: Any):
     """The state of checkpoint `step` shaped (and sharded) like `abstract_state` (jax.eval_shape
     of the trainer's init, with shardings); ValueError naming the first leaf whose shape differs."""
     target = _abstract_data(abstract_state)
@@ -149,9 +146,5 @@ def restore(mngr: ocp.CheckpointManager, step: int, abstract_state: Any, with_ex
         if saved.get(path) != wanted.get(path):
             raise ValueError(f"checkpoint step {step}: state{path} has shape {saved.get(path)}, "
                              f"this architecture needs {wanted.get(path)}")
-    items = {"state": ocp.args.StandardRestore(target)}
-    if with_extra:
-        items["extra"] = ocp.args.StandardRestore()
-    out = mngr.restore(step, args=ocp.args.Composite(**items))
-    state = _wrap_keys(out["state"], abstract_state)
-    return (state, out.get("extra")) if with_extra else state
+    out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
+    return _wrap_keys(out["state"], abstract_state)
