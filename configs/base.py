@@ -1,10 +1,15 @@
-"""The one source of truth for REFERENCE.md's values: the paper-scale PSL recipe.
+"""The paper-scale PSL recipe, and the one source of REFERENCE.md's learning values. The world's
+(episode length, camera, geodesic range, reward form) are read from envs/config.py, and the
+goal-view and support-bank constants from their modules: those are their sources.
 
 Every recipe starts from `base_config()` and overrides what it changes. Sections:
-agent (psljax.networks.AgentConfig), clip (the frozen VLM), env (houses, task, camera),
+agent (psljax.networks.NetworkConfig), clip (the frozen VLM), env (houses, task, camera),
 store (goal-view selection, paper Eq. 1), ppo, augment, support_bank, log.
 """
 from ml_collections import ConfigDict
+
+from envs.config import CameraConfig, TaskConfig
+from psljax import goal_store, support_bank
 
 
 def base_config() -> ConfigDict:
@@ -33,18 +38,18 @@ def base_config() -> ConfigDict:
         num_goals=32,                      # goal pool per house
         goal_seed=0,
         reward_type="psl",                 # psl: yaw-only angle terms (PRR); zson: full rotation
-        angle_reward="gated",              # gated: 1[d_t <= 1](theta_{t-1} - theta_t) (ZSON default); atg_fix
-        max_steps=500,
+        angle_reward=TaskConfig.angle_reward,  # gated: 1[d_t <= 1](theta_{t-1} - theta_t) (ZSON); atg_fix
+        max_steps=TaskConfig.max_steps,
         image_size=128,                    # rendered square frame (px); CLIP resizes to its own size
-        hfov_deg=79.0,
-        min_geodesic=1.0, max_geodesic=10.0,
+        hfov_deg=CameraConfig.hfov_deg,
+        min_geodesic=TaskConfig.min_geodesic, max_geodesic=TaskConfig.max_geodesic,
         goal_rgb=False,                    # layout_only agents need the goal image
         goal_store="",                     # .npz from `python -m psljax.goal_store build`; "" builds one
     ))
     c.store = ConfigDict(dict(
         gvs=True,                          # entropy-minimised goal view selection (paper Eq. 1)
-        pitches_deg=(0.0, -30.0, 30.0),    # PRR circles; (0.0,) without perspective relaxation
-        num_yaws=12, num_keep=10, image_size=224, temperature=0.0,  # 0: the CLIP's logit scale
+        pitches_deg=goal_store.PRR_PITCHES_DEG,  # PRR circles; (0.0,) without perspective relaxation
+        num_yaws=goal_store.NUM_YAWS, num_keep=goal_store.NUM_KEEP, image_size=224, temperature=0.0,  # 0: the CLIP's logit scale
     ))
     # ZSON ImageNav PPO recipe (REFERENCE.md)
     c.ppo = ConfigDict(dict(
@@ -60,7 +65,8 @@ def base_config() -> ConfigDict:
     c.augment = ConfigDict(dict(enabled=True, jitter=0.3, pad=4))
     # Support bank for semantic expansion inference (paper Eq. 3), built from the goal views that
     # training shows and saved in the run directory (support_bank.npz) for eval.py.
-    c.support_bank = ConfigDict(dict(enabled=True, threshold=0.8, capacity=100_000))
+    c.support_bank = ConfigDict(dict(enabled=True, threshold=support_bank.PAPER_THRESHOLD,
+                                     capacity=support_bank.DEFAULT_CAPACITY))
     c.log = ConfigDict(dict(
         checkpoint_every=10_000_000,       # env steps (paper: every 10M)
         keep_checkpoints=5,

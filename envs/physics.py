@@ -38,8 +38,9 @@ from envs.geodesic import footprint_boxes, rect_distance
 from envs.mjcf import GROUP_PROXY, PROXY_BITS, agent_xml, collision_proxies, load_mjcf, mjcf_document, yaw_quat
 from envs.scene import Scene
 
-STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN = range(6)
-NUM_ACTIONS = 6
+ACTION_NAMES = ("STOP", "FORWARD", "LEFT", "RIGHT", "UP", "DOWN")  # habitat's six discrete actions
+STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN = range(len(ACTION_NAMES))
+NUM_ACTIONS = len(ACTION_NAMES)
 DEFAULT_SLOTS = 8    # K: proxies fed to MJX per check
 _FAR = 1.0e4         # m: padding proxies sit this far away on both x and y
 _PAD_SIZE = 0.01     # m: half extent of padding proxies

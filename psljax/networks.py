@@ -1,6 +1,6 @@
 """PSL and baseline navigation agents (paper Sec. 4.2), pure-functional Flax linen.
 
-One `NavAgent` serves four agent kinds, chosen by `AgentConfig.kind`:
+One `NavAgent` serves four agent kinds, chosen by `NetworkConfig.kind`:
   psl            z_O = enc(rgb); z_SP = SPM(z_S ⊕ z_G); core input z_SP ⊕ z_O ⊕ emb(a_{t-1})
   zson           core input z_O ⊕ z_G ⊕ emb(a_{t-1})         (no CLIP observation, no SPM)
   semantic_only  core input z_S ⊕ z_G ⊕ emb(a_{t-1})         (two frozen CLIP towers)
@@ -22,7 +22,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-N_ACTIONS = 6  # STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN
+from envs.physics import NUM_ACTIONS
+
+N_ACTIONS = NUM_ACTIONS  # the env's action set (envs.physics): STOP, FORWARD, LEFT, RIGHT, UP, DOWN
 AGENT_KINDS = ("psl", "zson", "semantic_only", "layout_only")
 # Which observation inputs each kind reads (besides prev_action / first).
 KIND_INPUTS = {
@@ -202,7 +204,7 @@ class RecurrentStep(nn.Module):
 
 # ----------------------------------------------------------------------------- the agent
 @dataclasses.dataclass(frozen=True)
-class AgentConfig:
+class NetworkConfig:
     """Architecture of a NavAgent (hashable; built from config.agent by `agent_config`)."""
 
     kind: str = "psl"
@@ -244,16 +246,16 @@ class AgentConfig:
         return KIND_INPUTS[self.kind] + (("pointgoal",) if self.pointgoal != "none" else ())
 
 
-def agent_config(cfg) -> AgentConfig:
-    """AgentConfig from a mapping (e.g. config.agent); unknown keys are an error naming them."""
+def agent_config(cfg) -> NetworkConfig:
+    """NetworkConfig from a mapping (e.g. config.agent); unknown keys are an error naming them."""
     d = dict(cfg)
-    names = {f.name for f in dataclasses.fields(AgentConfig)}
+    names = {f.name for f in dataclasses.fields(NetworkConfig)}
     unknown = sorted(set(d) - names)
     if unknown:
         raise ValueError(f"agent: unknown keys {unknown}; valid keys are {sorted(names)}")
     if "spm_hidden" in d:
         d["spm_hidden"] = tuple(int(h) for h in d["spm_hidden"])
-    return AgentConfig(**d)
+    return NetworkConfig(**d)
 
 
 class NavAgent(nn.Module):
@@ -271,7 +273,7 @@ class NavAgent(nn.Module):
     returns (carry, logits (T, B, N_ACTIONS) float32, value (T, B) float32).
     """
 
-    cfg: AgentConfig
+    cfg: NetworkConfig
 
     def _encoder(self, name):
         c = self.cfg
@@ -316,7 +318,7 @@ class NavAgent(nn.Module):
         return initial_carry(self.cfg.core, self.cfg.core_hidden, self.cfg.core_layers, batch)
 
 
-def dummy_obs(cfg: AgentConfig, batch: int, image_hw: tuple, goal_dim: int, clip_dim: int) -> dict:
+def dummy_obs(cfg: NetworkConfig, batch: int, image_hw: tuple, goal_dim: int, clip_dim: int) -> dict:
     """Zero inputs of the right shapes (T = 1) for `NavAgent.init`."""
     obs = {"prev_action": jnp.zeros((1, batch), jnp.int32), "first": jnp.ones((1, batch), bool)}
     shapes = {"rgb": image_hw + (3,), "goal_rgb": image_hw + (3,), "goal": (goal_dim,), "z_s": (clip_dim,),

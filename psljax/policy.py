@@ -53,7 +53,7 @@ class Policy(NamedTuple):
     inputs: Callable | None = None
 
 
-def env_inputs(agent_cfg: networks.AgentConfig) -> tuple:
+def env_inputs(agent_cfg: networks.NetworkConfig) -> tuple:
     """The env observation keys an agent reads (z_s is computed from 'rgb')."""
     return tuple(k for k in ("rgb", "goal", "goal_rgb", "pointgoal") if k in agent_cfg.inputs)
 
@@ -63,7 +63,7 @@ def to_float(frames):
     return frames.astype(jnp.float32) / 255.0 if frames.dtype == jnp.uint8 else frames.astype(jnp.float32)
 
 
-def make_policy(agent_cfg: networks.AgentConfig, clip_fn: Callable | None = None, augment=None) -> Policy:
+def make_policy(agent_cfg: networks.NetworkConfig, clip_fn: Callable | None = None, augment=None) -> Policy:
     """The NavAgent of `agent_cfg` as a Policy (module docstring); params = (agent params, frozen
     CLIP image params or None).
 
@@ -118,7 +118,7 @@ def make_policy(agent_cfg: networks.AgentConfig, clip_fn: Callable | None = None
 
 
 class RunPolicy(NamedTuple):
-    """A run's policy at one checkpoint: config (ConfigDict), agent_cfg (networks.AgentConfig), clip
+    """A run's policy at one checkpoint: config (ConfigDict), agent_cfg (networks.NetworkConfig), clip
     (CLIPBundle), policy (`make_policy`, shared by every checkpoint of the same architecture and
     CLIP model, so compiled rollouts are too), params = (agent params, frozen CLIP image params or
     None), step (the checkpoint's update number), env_steps = step * num_envs * rollout_len."""

@@ -12,11 +12,11 @@ import numpy as np
 
 from envs import geodesic, render
 from envs.episodes import goal_points
+from envs.physics import ACTION_NAMES
 from psljax.tasks import TASKS
 
 FPS = 4
 FRAME_PX = (768, 256)  # width, height of a video frame (multiples of 16 for H.264)
-ACTION_NAMES = ("STOP", "FORWARD", "LEFT", "RIGHT", "UP", "DOWN")
 
 
 def agent_views(prep, trajectory: dict, e: int, steps: int) -> np.ndarray:

@@ -29,7 +29,7 @@ def make_obs(cfg, key, t=T, b=B):
 
 @pytest.fixture(scope="module")
 def psl():
-    cfg = networks.AgentConfig(kind="psl", core="lstm", **SMALL)
+    cfg = networks.NetworkConfig(kind="psl", core="lstm", **SMALL)
     agent = networks.NavAgent(cfg)
     obs = make_obs(cfg, jax.random.key(1))
     params = jax.jit(networks.init_params, static_argnums=0)(agent, jax.random.key(0), obs, agent.initial_carry(B))
@@ -75,7 +75,7 @@ def test_envs_are_independent(psl):
 @pytest.mark.parametrize("kind", networks.AGENT_KINDS)
 def test_kinds_read_exactly_their_inputs(kind):
     """Each kind's outputs move with the inputs it should read and ignore the others."""
-    cfg = networks.AgentConfig(kind=kind, core="gru" if kind == "zson" else "lstm", **SMALL)
+    cfg = networks.NetworkConfig(kind=kind, core="gru" if kind == "zson" else "lstm", **SMALL)
     agent = networks.NavAgent(cfg)
     full = make_obs(dataclasses.replace(cfg, kind="psl"), jax.random.key(2))
     full["goal_rgb"] = jax.random.uniform(jax.random.key(3), full["rgb"].shape)
@@ -95,7 +95,7 @@ def test_kinds_read_exactly_their_inputs(kind):
 def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
     """'oracle': the policy moves with obs['pointgoal']; 'aux': it does not, and a linear head on
     the core output sows its prediction (T, B, 3); 'none' reads nothing and sows nothing."""
-    cfg = networks.AgentConfig(kind="psl", core="gru", pointgoal=pointgoal, **SMALL)
+    cfg = networks.NetworkConfig(kind="psl", core="gru", pointgoal=pointgoal, **SMALL)
     assert ("pointgoal" in cfg.inputs) == (pointgoal != "none")
     agent = networks.NavAgent(cfg)
     obs = make_obs(dataclasses.replace(cfg, pointgoal="oracle"), jax.random.key(5))
@@ -115,11 +115,11 @@ def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
     else:
         assert "intermediates" not in sown or not sown["intermediates"]
     with pytest.raises(ValueError, match="agent.pointgoal"):
-        networks.AgentConfig(pointgoal="gps")
+        networks.NetworkConfig(pointgoal="gps")
 
 
 def test_spm_and_core_shapes_follow_config():
-    cfg = networks.AgentConfig(kind="psl", **dict(SMALL, spm_hidden=(32, 24), spm_out=10, core_layers=3))
+    cfg = networks.NetworkConfig(kind="psl", **dict(SMALL, spm_hidden=(32, 24), spm_out=10, core_layers=3))
     agent = networks.NavAgent(cfg)
     obs = make_obs(cfg, jax.random.key(4), t=1)
     params = jax.eval_shape(agent.init, jax.random.key(0), obs, agent.initial_carry(B))["params"]
@@ -172,11 +172,11 @@ def test_sobel_matches_scipy():
 
 def test_bad_agent_config_names_the_field():
     with pytest.raises(ValueError, match="agent.kind"):
-        networks.AgentConfig(kind="nope")
+        networks.NetworkConfig(kind="nope")
     with pytest.raises(ValueError, match="agent: unknown keys \\['coer'\\]"):
         networks.agent_config({"coer": "gru"})
     with pytest.raises(ValueError, match="agent.encoder_width"):
-        networks.AgentConfig(encoder_width=12, encoder_groups=8)
+        networks.NetworkConfig(encoder_width=12, encoder_groups=8)
 
 
 # ----------------------------------------------------------------------------- augmentation
