@@ -44,14 +44,16 @@ def parse_args(argv: list[str]):
 
 def resolve_config(args, overrides) -> tuple[ConfigDict, str]:
     """(config, run_dir). A resumed run starts from its own config.json. The config is validated
-    (`psljax.config_check`)."""
+    (`psljax.config_check`) and locked: no key can be added after this."""
     from psljax import config_check
     if args.resume:
         config = apply_overrides(config_check.load_run_config(args.resume), overrides)
         config_check.validate(config)
+        config.lock()
         return config, args.resume
     config = apply_overrides(load_config_file(args.config or DEFAULT_CONFIG), overrides)
     config_check.validate(config)
+    config.lock()
     name = config.name if args.name is None else args.name
     if not config_check.NAME.ok(name):
         raise ValueError(f"--name {name!r}: must be {config_check.NAME.want}")

@@ -121,6 +121,8 @@ def test_cli_overrides_and_variants():
     config, run_dir = train.resolve_config(args, overrides)
     assert config.ppo.num_envs == 512 and config.store.pitches_deg == (0, 30) and config.augment.enabled is False
     assert config.clip.pretrained is None  # random weights, as bench_train's --random-clip
+    with pytest.raises(AttributeError, match="locked"):  # a typo in code cannot add a key after the CLI
+        config.ppo.num_env = 3
     assert config.name == "psl-spm_gvs" and config.agent.kind == "psl" and config.env.reward_type == "zson"
     assert os.path.basename(run_dir).startswith("psl-spm_gvs-")
     with pytest.raises(ValueError, match="unknown config key 'ppo.num_env'; did you mean 'ppo.num_envs'"):
