@@ -55,9 +55,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import episodes, metrics, mjcf, physics, render, rewards
+from envs import episodes, goal_pools, metrics, mjcf, physics, render, rewards
 from envs.config import GOAL_VIEW_HFOV_DEG, AgentConfig, CameraConfig, TaskConfig
-from envs.episodes import EpisodeSpace, EvalEpisodes
+from envs.episodes import EvalEpisodes
+from envs.goal_pools import EpisodeSpace
 from envs.physics import (  # noqa: F401  (re-exported: the action codes NavEnv takes)
     LOOK_DOWN, LOOK_UP, MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT)
 from envs.scene import PackedScene, Scene, stack_scenes
@@ -149,7 +150,7 @@ class ImageNavSampler:
         """A house, a start pose in the task's geodesic range and one valid view of a pool goal."""
         k_house, k_episode, k_view = jax.random.split(key, 3)
         house = jax.random.randint(k_house, (), 0, self.space.num_houses)
-        xy, yaw, goal, _ = episodes.sample_imagenav_episode(k_episode, self.space, house,
+        xy, yaw, goal, _ = goal_pools.sample_imagenav_episode(k_episode, self.space, house,
                                                             task.min_geodesic, task.max_geodesic)
         gv = self.goal_views
         view = jax.random.categorical(k_view, jnp.where(gv.valid[house, goal], 0.0, -jnp.inf))
@@ -158,7 +159,7 @@ class ImageNavSampler:
 
     def distance(self, house, goal, xy):
         """Geodesic distance (m) from xy (..., 2) to the pool goal."""
-        return episodes.distance_to_goal(self.space, house, goal, xy)
+        return goal_pools.distance_to_goal(self.space, house, goal, xy)
 
     def goal_embedding(self, house, goal, view):
         """The goal view's embedding (..., D) float32."""

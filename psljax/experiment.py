@@ -14,7 +14,7 @@ from typing import Any, Callable, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from envs import episodes, nav_env
+from envs import goal_pools, nav_env
 from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.scene import generate_house
 import psljax.vlm  # noqa: F401  (registers the offline default VLM 'psljax/world-small' with load_clip)
@@ -126,7 +126,7 @@ def build(config, cache_dir: str = ".cache") -> Experiment:
     clip = load_vlm(config)
     task = task_config(config)
     scenes = [make_house(config, s) for s in seeds]
-    space = episodes.build_episode_space(scenes, int(config.env.num_goals), int(config.env.goal_seed), task)
+    space = goal_pools.build_episode_space(scenes, int(config.env.num_goals), int(config.env.goal_seed), task)
     store = goal_store(config, clip, space, cache_dir)
     env = nav_env.NavEnv(nav_env.build_houses(scenes), nav_env.ImageNavSampler(space, store.goal_views(space)),
                          reward_type=config.env.reward_type, task=task, agent=AgentConfig(),

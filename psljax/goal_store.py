@@ -119,7 +119,7 @@ class StoreSettings:
     hfov_deg: goal camera HFOV (ZSON: 90); camera_height (m); num_yaws, pitches_deg: the rendered
     circles (PRR: several pitches); num_keep: views kept per goal; gvs: entropy selection on, else
     ZSON's 4 views; categories, template: the entropy queries q_c; temperature: tau of Eq. 1;
-    goal_seed: the `seed` of `envs.episodes.build_episode_space` whose goal pools the store covers.
+    goal_seed: the `seed` of `envs.goal_pools.build_episode_space` whose goal pools the store covers.
     """
 
     clip_id: str
@@ -180,7 +180,7 @@ class GoalViewStore:
 
     def goal_views(self, space=None):
         """NavEnv's goal-view table (`envs.nav_env.GoalViews`; all views valid). Given the
-        `envs.episodes.EpisodeSpace` NavEnv will use, first checks that it holds the same houses
+        `envs.goal_pools.EpisodeSpace` NavEnv will use, first checks that it holds the same houses
         (seeds, in order) and goal points (ValueError naming the house otherwise)."""
         from envs.nav_env import GoalViews
         if space is not None:
@@ -375,9 +375,9 @@ def build_house_store(scene, goal_xy, embed: Callable, text_emb, settings: Store
 
 
 def house_goal_points(scene, num_goals: int, goal_seed: int = 0) -> np.ndarray:
-    """Goal pool (G, 2) m of one house, exactly as `envs.episodes.build_episode_space(...,
+    """Goal pool (G, 2) m of one house, exactly as `envs.goal_pools.build_episode_space(...,
     seed=goal_seed)` draws it for NavEnv."""
-    from envs.episodes import build_episode_space
+    from envs.goal_pools import build_episode_space
     return np.asarray(build_episode_space([scene], num_goals, seed=goal_seed).goal_xy[0], np.float32)
 
 

@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import episodes, geodesic
+from envs import episodes, geodesic, goal_pools
 from envs.config import AgentConfig, TaskConfig
 from envs.mjcf import scene_to_mjcf
 from envs.scene import COLORS, STRUCTURE, Primitive, Scene, SceneObject
@@ -107,7 +107,7 @@ def houses():
 
 @pytest.fixture(scope="module")
 def space(houses):
-    return episodes.build_episode_space(houses, num_goals=4, seed=3)
+    return goal_pools.build_episode_space(houses, num_goals=4, seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -117,8 +117,8 @@ def grids(houses):
 
 def test_goal_pool_spreads_goals_over_the_main_floor(houses, grids):
     grid = grids[0]
-    pool = episodes.goal_pool(houses[0], grid, 5, np.random.default_rng(0))
-    floor = episodes.main_component(grid)
+    pool = goal_pools.goal_pool(houses[0], grid, 5, np.random.default_rng(0))
+    floor = goal_pools.main_component(grid)
     assert floor[pool.goal_cells[:, 0], pool.goal_cells[:, 1]].all()
     assert len({tuple(c) for c in pool.goal_cells}) == 5
     ref = _dijkstra_ref(np.asarray(grid.free), grid.cell, [tuple(pool.goal_cells[2])])
@@ -139,7 +139,7 @@ def test_episode_space_pads_houses_to_common_shapes(space, grids):
     np.testing.assert_array_equal(np.asarray(space.free[1, :, :60]), np.asarray(grids[1].free))
     assert not np.asarray(space.free[1, :, 60:]).any()
     assert (np.asarray(space.goal_field[1, :, :, 60:]) == geodesic.UNREACHABLE).all()
-    assert np.asarray(space.num_nav).tolist() == [int(episodes.main_component(g).sum()) for g in grids]
+    assert np.asarray(space.num_nav).tolist() == [int(goal_pools.main_component(g).sum()) for g in grids]
     np.testing.assert_array_equal(np.asarray(space.seed), [7, 8])
 
 
@@ -147,7 +147,7 @@ def test_episode_space_pads_houses_to_common_shapes(space, grids):
 def sampled(space):
     keys = jax.random.split(jax.random.key(0), 256)
     house = jnp.arange(256) % 2
-    fn = jax.jit(jax.vmap(episodes.sample_imagenav_episode, (0, None, 0, None, None)))
+    fn = jax.jit(jax.vmap(goal_pools.sample_imagenav_episode, (0, None, 0, None, None)))
     return house, fn(keys, space, house, 1.5, 3.0), fn
 
 
@@ -168,7 +168,7 @@ def test_device_episodes_respect_range_and_are_collision_free(houses, grids, spa
         goals_xy = np.asarray(space.goal_xy[h])[goal[sel]]
         for s, g, d in list(zip(start[sel], goals_xy, geo[sel]))[:20]:
             assert geodesic.geodesic_distance(grids[h], s, g) == pytest.approx(d, abs=5e-3)
-    got = jax.vmap(episodes.distance_to_goal, (None, 0, 0, 0))(space, house, jnp.asarray(goal), jnp.asarray(start))
+    got = jax.vmap(goal_pools.distance_to_goal, (None, 0, 0, 0))(space, house, jnp.asarray(goal), jnp.asarray(start))
     np.testing.assert_allclose(np.asarray(got), geo, atol=1e-6)
 
 
@@ -181,9 +181,9 @@ def test_device_sampling_covers_houses_and_goals(sampled):
 
 
 def test_stack_pools_rejects_bad_ranges(houses, grids):
-    pool = episodes.goal_pool(houses[1], grids[1], 2, np.random.default_rng(0))
+    pool = goal_pools.goal_pool(houses[1], grids[1], 2, np.random.default_rng(0))
     with pytest.raises(ValueError, match="house 8: only"):
-        episodes.stack_pools([pool], TaskConfig(min_geodesic=9.0, max_geodesic=10.0))
+        goal_pools.stack_pools([pool], TaskConfig(min_geodesic=9.0, max_geodesic=10.0))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -225,7 +225,7 @@ def test_round_trip_through_json_gz(datasets):
 
 def test_starts_are_navigable_and_geodesics_match(furnished, datasets):
     grid = geodesic.occupancy_grid(furnished)
-    floor = episodes.main_component(grid)
+    floor = goal_pools.main_component(grid)
     for task, (_, path) in datasets.items():
         for ep in episodes.load_episodes(path):
             xy = ep["start_position"][:2]
@@ -240,7 +240,7 @@ def test_starts_are_navigable_and_geodesics_match(furnished, datasets):
 
 def test_objectnav_viewpoints_are_near_navigable_and_see_the_object(furnished, datasets, rays):
     grid = geodesic.occupancy_grid(furnished)
-    floor = episodes.main_component(grid)
+    floor = goal_pools.main_component(grid)
     data, _ = datasets["objectnav"]
     assert {k.split("_", 1)[1] for k in data["goals_by_category"]} == {"sofa", "chair", "plant"}
     assert len(data["goals_by_category"]["7_chair"]) == 3

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import episodes, geodesic
+from envs import episodes, geodesic, goal_pools
 from envs.config import CameraConfig, TaskConfig
 from envs.nav_env import (LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, DatasetEpisodes, FreezeDone, GoalViews,
                           ImageNavSampler, NavEnv, build_houses, random_goal_views)
@@ -25,7 +25,7 @@ TASK = TaskConfig(max_steps=MAX_STEPS)
 def world():
     scenes = [generate_house(s, num_rooms=2) for s in house_seeds("train", 2)]
     houses = build_houses(scenes)
-    space = episodes.build_episode_space(scenes, GOALS)
+    space = goal_pools.build_episode_space(scenes, GOALS)
     gv = random_goal_views(space, VIEWS, DIM, seed=1)
     # Views at three pitches; the last view of house 1's goals is padding (never sampled).
     pitch = np.broadcast_to(np.radians([0.0, 30.0, -30.0]).astype(np.float32), gv.pitch.shape).copy()

@@ -173,14 +173,14 @@ def test_pointgoal_aux_loss_adds_to_the_ppo_loss():
     (a NumPy reference from the sown prediction), and that term trains the head. A ZSON agent
     on one real house with random goal embeddings (no CLIP, no goal-view store to build)."""
     from configs.tiny import get_config
-    from envs import episodes
+    from envs import goal_pools
     from envs.config import CameraConfig
     from envs.nav_env import ImageNavSampler, NavEnv, build_houses, random_goal_views
     from envs.scene import generate_house, house_seeds
     from psljax import networks
 
     scenes = [generate_house(s, num_rooms=2) for s in house_seeds("train", 1)]
-    space = episodes.build_episode_space(scenes, 4)
+    space = goal_pools.build_episode_space(scenes, 4)
     t, n, d, size = 3, 8, 16, 16
     env = NavEnv(build_houses(scenes), ImageNavSampler(space, random_goal_views(space, 2, d)),
                  camera=CameraConfig(height=size, width=size))
