@@ -21,9 +21,10 @@ import numpy as np
 
 from envs import physics, render
 from envs.config import CameraConfig, TaskConfig
-from envs.episodes import build_episode_space
+from envs.goal_pools import build_episode_space
 from envs.nav_env import NUM_ACTIONS, ImageNavSampler, NavEnv, build_houses, random_goal_views
 from envs.scene import generate_house, house_seeds
+from envs.timing import timed
 
 
 def pick_houses(num_houses: int, target_primitives: int, tolerance: float = 0.25, max_tries: int = 200):
@@ -39,25 +40,18 @@ def pick_houses(num_houses: int, target_primitives: int, tolerance: float = 0.25
     return [scene for _, scene in scored[:num_houses]]
 
 
-def _timed(fn, args, repeats: int) -> tuple[float, float]:
-    """(compile + first run seconds, best run seconds) of a jitted fn."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    jax.block_until_ready(compiled(*args))
-    first = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        best = min(best, time.perf_counter() - t0)
-    return first, best
+def _jit_timed(fn, args, repeats: int) -> tuple[float, float]:
+    """(compile + first run seconds, best run seconds) of fn(*args) jitted."""
+    jitted = jax.jit(fn)
+    t = timed(lambda: jitted(*args), repeats)
+    return t.first_s, t.best_s
 
 
 def bench_physics(env: NavEnv, states, steps: int, repeats: int) -> dict:
     """(a) MJX motion and collision alone, random actions from the envs' start poses."""
     rollout = physics.make_rollout(env.mjx_model, steps, env.agent)
     pose = physics.AgentPose(xy=states.agent_xy, yaw=states.agent_yaw, pitch=states.camera_pitch)
-    compile_s, run_s = _timed(rollout, (env.houses.geoms, states.episode.house, pose, jax.random.key(1)), repeats)
+    compile_s, run_s = _jit_timed(rollout, (env.houses.geoms, states.episode.house, pose, jax.random.key(1)), repeats)
     return {"compile_s": compile_s, "steps_per_s": states.agent_yaw.shape[0] * steps / run_s}
 
 
@@ -74,7 +68,7 @@ def bench_render(env: NavEnv, states, steps: int, repeats: int, size: int) -> di
             return yaw + math.radians(30.0), rgb[:, 0, 0, 0] + depth[:, 0, 0]
         return jax.lax.scan(body, yaw0, None, length=steps)[1]
 
-    compile_s, run_s = _timed(run, (env.houses.packed, states.agent_yaw, states.camera_pitch), repeats)
+    compile_s, run_s = _jit_timed(run, (env.houses.packed, states.agent_yaw, states.camera_pitch), repeats)
     return {"compile_s": compile_s, "steps_per_s": house.shape[0] * steps / run_s}
 
 
@@ -92,7 +86,7 @@ def bench_step(env: NavEnv, states, steps: int, repeats: int, mode: str = "batch
             return s, s.reward
         return jax.lax.scan(body, states, jax.random.split(key, steps))
 
-    compile_s, run_s = _timed(run, (env, states, jax.random.key(2)), repeats)
+    compile_s, run_s = _jit_timed(run, (env, states, jax.random.key(2)), repeats)
     return {"compile_s": compile_s, "steps_per_s": states.reward.shape[0] * steps / run_s}
 
 

@@ -23,7 +23,6 @@ ranking) are fed to MJX, which stays the authority on contact. K = 8 is plenty: 
 from __future__ import annotations
 
 import math
-import time
 from typing import Any, Sequence
 
 import flax.struct
@@ -37,6 +36,7 @@ from envs.config import AgentConfig
 from envs.geodesic import footprint_boxes, rect_distance
 from envs.mjcf import GROUP_PROXY, PROXY_BITS, agent_xml, collision_proxies, load_mjcf, mjcf_document, yaw_quat
 from envs.scene import Scene
+from envs.timing import timed
 
 ACTION_NAMES = ("STOP", "FORWARD", "LEFT", "RIGHT", "UP", "DOWN")  # habitat's six discrete actions
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN = range(len(ACTION_NAMES))
@@ -244,15 +244,10 @@ def physics_bench(num_envs: int = 256, num_steps: int = 100, seeds: Sequence[int
     index, xy = free_start_poses(scenes, num_envs, np.random.default_rng(0))
     pose = AgentPose(xy=jnp.asarray(xy), yaw=jnp.zeros(num_envs), pitch=jnp.zeros(num_envs))
     run = jax.jit(make_rollout(mjx_model, num_steps))
-    args = (jax.device_put(world), jnp.asarray(index), pose, jax.random.key(0))
-    t0 = time.perf_counter()
-    jax.block_until_ready(run(*args))
-    compile_s = time.perf_counter() - t0
-    best = math.inf
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(*args[:3], jax.random.key(r + 1)))
-        best = min(best, time.perf_counter() - t0)
+    args = (jax.device_put(world), jnp.asarray(index), pose)
+    keys = iter(jax.random.split(jax.random.key(1), repeats + 1))  # a fresh key per call
+    t = timed(lambda: run(*args, next(keys)), repeats)
+    compile_s, best = t.first_s, t.best_s
     figures = {"num_envs": num_envs, "num_steps": num_steps, "proxies_per_house": max_geoms, "slots": slots,
                "compile_s": compile_s, "world_steps_per_s": num_envs * num_steps / best}
     print(f"physics [{jax.devices()[0].platform}] envs={num_envs} steps={num_steps} proxies<={max_geoms} "

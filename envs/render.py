@@ -37,13 +37,13 @@ import argparse
 import functools
 import json
 import math
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from envs.files import write_text
+from envs.timing import timed
 from envs.scene import BOX, CYLINDER, MATERIALS, PackedScene, Scene, pack_scene
 
 T_MIN = 1e-4                                   # m; crossings nearer than this are ignored
@@ -661,19 +661,6 @@ def save_png(path: str, rgb) -> None:
 # ----------------------------------------------------------------------------------------------
 # Benchmark: python -m envs.render --bench [--num-envs 64 256] [--size 32 64] [--methods ...]
 
-def _timed(fn, repeats: int):
-    """(first result, seconds of the first call (compile included), median seconds of `repeats` more)."""
-    t0 = time.perf_counter()
-    res = jax.block_until_ready(fn())
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return res, compile_s, float(np.median(times))
-
-
 def _bench_cameras(scenes: list[Scene], num_envs: int, seed: int = 0):
     """num_envs cameras at 0.88 m, spread over the houses' rooms, random yaw, pitch in +-30 deg."""
     rng = np.random.default_rng(seed)
@@ -715,7 +702,8 @@ def bench(num_envs=(64,), sizes=(32, 64), methods=METHODS, depth_only=(False, Tr
                     fn = functools.partial(render_depth_batch if d_only else render_batch, height=size,
                                            width=size, hfov_deg=hfov_deg, method=method, k=k, tile=tile, chunk=chunk,
                                            budget=budget)
-                    _, compile_s, dt = _timed(lambda: fn(packed, *cams), repeats)
+                    t = timed(lambda: fn(packed, *cams), repeats)
+                    compile_s, dt = t.first_s, t.median_s
                     row = dict(method=method, shade=not d_only, B=b, size=size, P=p, compile_s=compile_s,
                                frames_per_s=b / dt, rays_per_s=b * size * size / dt)
                     rows.append(row)
@@ -760,8 +748,8 @@ def bench_mjx_peer(num_envs: int = 64, size: int = 64, repeats: int = 3, hfov_de
     out = {}
     for name, fn in (("psljax cull", lambda: ours(packed, idx, pos, yaw, pitch)),
                      ("mjx.ray vmapped", lambda: mjx_depth(pos, yaw, pitch))):
-        res, compile_s, dt = _timed(fn, repeats)
-        out[name] = dict(result=res, compile_s=compile_s, frames_per_s=num_envs / dt)
+        t = timed(fn, repeats)
+        out[name] = dict(result=t.result, compile_s=t.first_s, frames_per_s=num_envs / t.median_s)
     (depth, prim_id), ref = out["psljax cull"]["result"], np.asarray(out["mjx.ray vmapped"]["result"])
     kinds = np.asarray(packed.kind[0])
     prim_id = np.asarray(prim_id)

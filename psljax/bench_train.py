@@ -16,12 +16,9 @@ import time
 
 
 def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+    """Best seconds of fn() over `repeats` calls after one warm call (`envs.timing.timed`)."""
+    from envs.timing import timed
+    return timed(fn, repeats).best_s
 
 
 def main(argv=None) -> dict:

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import argparse
 import functools
-import time
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.timing import timed
 from psljax.goal_store import check_temperature, load_checked_npz, save_checked_npz
 
 PAPER_THRESHOLD = 0.8        # lambda of Sec. 4.4
@@ -311,12 +311,7 @@ def benchmark(num_bank: int = 100_000, dim: int = 1024, batch_sizes=(1, 16, 64, 
     rows = []
     for q in batch_sizes:
         query = jax.random.normal(jax.random.fold_in(key_q, q), (q, dim))
-        fn(query, bank, mask=mask).block_until_ready()
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            out = fn(query, bank, mask=mask)
-        out.block_until_ready()
-        dt = (time.perf_counter() - t0) / repeats
+        dt = timed(lambda: fn(query, bank, mask=mask), repeats, pipelined=True).median_s
         rows.append(dict(batch=q, seconds=dt, queries_per_s=q / dt, bank_gb_per_s=bank_bytes / dt / 1e9))
     return rows
 
@@ -329,12 +324,7 @@ def copy_bandwidth(num_bank: int = 100_000, dim: int = 1024, dtype=jnp.float16, 
     out = {}
     for name, fn, moved in (("copy_gb_per_s", jax.jit(lambda b: b + 1), 2 * nbytes),
                             ("read_gb_per_s", jax.jit(lambda b: b.sum(0, dtype=jnp.float32)), nbytes)):
-        fn(bank).block_until_ready()
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            r = fn(bank)
-        r.block_until_ready()
-        out[name] = moved / ((time.perf_counter() - t0) / repeats) / 1e9
+        out[name] = moved / timed(lambda: fn(bank), repeats, pipelined=True).median_s / 1e9
     return out
 
 

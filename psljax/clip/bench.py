@@ -20,15 +20,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-
-def _time(fn, warmup, iters, sync):
-    for _ in range(warmup):
-        sync(fn())
-    start = time.perf_counter()
-    for _ in range(iters):
-        out = fn()
-    sync(out)
-    return time.perf_counter() - start, out
+from envs.timing import timed  # noqa: E402
 
 
 def main(argv=None):
@@ -75,11 +67,12 @@ def main(argv=None):
         x = rng.standard_normal((batch, 224, 224, 3), dtype=np.float32)
         xt = torch.from_numpy(x).permute(0, 3, 1, 2).contiguous().to(tdev)
         model = model.to(tdev)
-        sync_t = (lambda _: torch.cuda.synchronize()) if cuda else (lambda _: None)
+        sync_t = (lambda x: (torch.cuda.synchronize(), x)[1]) if cuda else (lambda x: x)
         ref = None
         for impl, autocast in (("torch eager fp32", False), ("torch eager bf16 autocast", True)):
             with torch.no_grad(), torch.autocast(tdev.type, dtype=torch.bfloat16, enabled=autocast):
-                seconds, out = _time(lambda: model.visual(xt), args.warmup, iters, sync_t)
+                t = timed(lambda: model.visual(xt), iters, sync_t, pipelined=True, warmup=args.warmup)
+                seconds, out = t.median_s * iters, t.result
             out = out.float().cpu().numpy()
             ref = out if ref is None else ref
             record({"model": name, "impl": impl, "images_per_s": batch * iters / seconds,
@@ -96,7 +89,8 @@ def main(argv=None):
             start = time.perf_counter()
             compiled = tower.lower(params, xj).compile()
             compile_s = time.perf_counter() - start
-            seconds, out = _time(lambda: compiled(params, xj), args.warmup, iters, jax.block_until_ready)
+            t = timed(lambda: compiled(params, xj), iters, pipelined=True, warmup=args.warmup)
+            seconds, out = t.median_s * iters, t.result
             record({"model": name, "impl": f"flax jit {jnp.dtype(dtype).name}", "images_per_s": batch * iters / seconds,
                     "ms_per_batch": 1e3 * seconds / iters, "compile_s": compile_s,
                     "rel_err": float(_rel(np.asarray(out, np.float32), ref))})
