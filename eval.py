@@ -1,14 +1,13 @@
 """Evaluate a trained run on a navigation task: jitted batch evaluation (`psljax.evaluate`).
 
-  python eval.py --run runs/default-20260101-120000 --task objectnav
+  python eval.py --run runs/default-20260101-120000 --task objectnav   # or: --list-tasks
   python eval.py --run RUN --task instancenav_text --goal-mode text --seeds 3 --videos 4
-  python eval.py --run RUN --task objectnav --all-checkpoints     # sweep; marks the best (or: --list-tasks)
+  python eval.py --run RUN --task objectnav --all-checkpoints     # sweep; marks the best
 
-Episodes: --episodes FILE (habitat-style json.gz, `python -m envs.episodes`), else
-data/datasets/<kind>/val/val.json.gz when present, else a small dataset generated once from
-val houses (--split train: the run's own) into RUN/eval/datasets/<kind>/. Writes RUN/eval/
-<task>-<goal_mode>[-train].json (per-episode and aggregated metrics, overall and per category) and
-prints the paper's table; the sweep writes RUN/eval/sweep-<task>-<goal_mode>.{csv,png}, best-*.json.
+Episodes: --episodes FILE (`python -m envs.episodes`), else data/datasets/<kind>/val/val.json.gz,
+else a dataset generated once from val houses (--split train: the run's own) into RUN/eval/datasets/.
+Writes RUN/eval/<task>-<goal_mode>[-train].json (per-episode and aggregated metrics, overall and
+per category) and prints the paper's table; a sweep writes RUN/eval/sweep-*.{csv,png}, best-*.json.
 """
 from __future__ import annotations
 
@@ -29,7 +28,9 @@ def parse_args(argv):
     p.add_argument("--checkpoint", default=None, help="STEP (update number), 'best' (after a sweep) or 'latest' (default)")
     p.add_argument("--episodes", default=None, help="episode dataset file (json.gz)")
     p.add_argument("--split", choices=("val", "train"), default="val", help="generated episodes' houses")
-    p.add_argument("--goal-mode", choices=GOAL_MODES, default=None, help="text goals: sei (default), text, nearest")
+    p.add_argument("--goal-mode", choices=GOAL_MODES, default=None, help="text goals: sei, text or nearest "
+                   "(default: text for a zson run, else sei)")
+    p.add_argument("--object-template", default=None, help="ObjectNav prompt with {object} (default: the bare name)")
     p.add_argument("--seeds", type=int, default=1, help="repeat with seeds 0..N-1; report mean and std")
     p.add_argument("--num-envs", type=int, default=None, help="episodes per batch (default: all at once)")
     p.add_argument("--max-steps", type=int, default=None, help="default: the run's env.max_steps")
@@ -59,7 +60,7 @@ def main(argv=None):
         return print(tasks.describe())
     common = dict(episodes_path=args.episodes, goal_mode=args.goal_mode, seeds=args.seeds, num_envs=args.num_envs,
                   deterministic=args.deterministic, max_steps=args.max_steps, cache_dir=args.cache_dir,
-                  progress=not args.no_progress)
+                  progress=not args.no_progress, object_template=args.object_template)
     if args.all_checkpoints:
         from psljax import sweep
         out = sweep.sweep(args.run, args.task, **common)
@@ -70,8 +71,7 @@ def main(argv=None):
                                    baselines=not args.no_baselines, split=args.split, **common)
     print(f"{report['table']}\ncheckpoint {report['checkpoint']} ({report['env_steps']} env steps), "
           f"{report['num_episodes']} episodes of {report['episodes_file']}; wrote {report['path']}")
-    for v in report.get("videos", []):
-        print(f"video {v}")
+    print("".join(f"video {v}\n" for v in report.get("videos", [])), end="")
     return report
 
 

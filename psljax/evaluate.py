@@ -407,21 +407,22 @@ def support_bank(run: RunPolicy, cache_dir: str = ".cache"):
     return sb.support_bank_from_store(store, capacity=min(sb.DEFAULT_CAPACITY, views))
 
 
-def text_queries(run: RunPolicy, task: str, eps: list[dict]) -> np.ndarray:
-    """(E, D) CLIP text queries z_T: ObjectNav prompts of the category, InstanceNav
-    (intrinsic bindings + extrinsic) / 2 (`psljax.text_queries`)."""
+def text_queries(run: RunPolicy, task: str, eps: list[dict], object_template: str | None = None) -> np.ndarray:
+    """(E, D) CLIP text queries z_T: ObjectNav prompts of the category (`object_template`, default
+    the bare name), InstanceNav (intrinsic bindings + extrinsic) / 2 (`psljax.text_queries`)."""
     from psljax import text_queries as tq
     encode = tq.clip_text_encoder(run.clip)
     if TASKS[task][0] == "objectnav":
         cats = sorted({ep["object_category"] for ep in eps})
-        table = dict(zip(cats, tq.object_text_query(encode, cats)))
+        table = dict(zip(cats, tq.object_text_query(encode, cats, object_template or tq.DEFAULT_OBJECT_TEMPLATE)))
         return np.stack([table[ep["object_category"]] for ep in eps])
     return np.stack([tq.instance_text_query(encode, ep["attribute_data"]["intrinsic_attributes"],
                                             ep["attribute_data"]["extrinsic_attributes"]) for ep in eps])
 
 
 def goal_embeddings(run: RunPolicy, task: str, goal_mode: str, eps: list[dict], scenes: list[Scene],
-                    ev: episodes_lib.EvalEpisodes, cache_dir: str = ".cache") -> np.ndarray:
+                    ev: episodes_lib.EvalEpisodes, cache_dir: str = ".cache",
+                    object_template: str | None = None) -> np.ndarray:
     """(E, D) L2-normalised goal embeddings of the episodes (module docstring)."""
     from psljax import experiment
     from psljax import support_bank as sb
@@ -431,7 +432,7 @@ def goal_embeddings(run: RunPolicy, task: str, goal_mode: str, eps: list[dict], 
         embed = jax.jit(lambda p, x: encode_image(run.clip, p, x))
         return unit(np.concatenate([np.asarray(embed(run.clip.params["image"], images[i:i + 64]))
                                     for i in range(0, len(images), 64)]))
-    query = text_queries(run, task, eps)
+    query = text_queries(run, task, eps, object_template)
     if goal_mode == "text":
         return unit(query)
     temperature = experiment.store_settings(run.config, run.clip).temperature
@@ -454,7 +455,8 @@ class Prepared(NamedTuple):
 
 
 def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
-            max_steps: int | None = None, cache_dir: str = ".cache", split: str = "val") -> Prepared:
+            max_steps: int | None = None, cache_dir: str = ".cache", split: str = "val",
+            object_template: str | None = None) -> Prepared:
     """Load, validate and build a task's evaluation on a run (errors name the file / episode /
     field; nothing of the rollout is compiled)."""
     import os
@@ -481,7 +483,7 @@ def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal
         hint = (f"; scenes {missing} are missing from {folder} and were regenerated with generate_house(seed), "
                 "which may not be the houses the episodes were made in") if missing else ""
         raise ValueError(f"{path}: {err}{hint}") from None
-    goal = goal_embeddings(run, task, goal_mode, eps, scenes, ev, cache_dir)
+    goal = goal_embeddings(run, task, goal_mode, eps, scenes, ev, cache_dir, object_template)
     goal_rgb = None
     if "goal_rgb" in run.agent_cfg.inputs:
         rgb = goal_images(scenes, ev, int(run.config.env.image_size))
@@ -546,11 +548,21 @@ def run_methods(prep: Prepared, methods: dict, *, seeds: int = 1, num_envs: int 
     return summaries, results
 
 
+def run_agent_kind(run_dir: str) -> str | None:
+    """The method (config agent.kind) of a run folder, which picks a text goal's default mode;
+    None when the folder has no readable config (the loader then names the problem)."""
+    from psljax.config_check import load_run_config
+    try:
+        return str(load_run_config(run_dir).agent.kind)
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path: str | None = None,
                  goal_mode: str | None = None, seeds: int = 1, num_envs: int | None = None,
                  deterministic: bool = False, max_steps: int | None = None, videos: int = 0,
                  baselines: bool = True, cache_dir: str = ".cache", progress: bool = True,
-                 split: str = "val") -> dict:
+                 split: str = "val", object_template: str | None = None) -> dict:
     """`python eval.py`: evaluate a run's checkpoint on a task (and the random / forward-only
     reference rows on the same episodes); writes <run>/eval/<task>-<goal_mode>.json (summary and
     per-episode metrics; <task>-<goal_mode>-train.json for split 'train', see `default_episodes`),
@@ -561,7 +573,7 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     import os
 
     from envs.files import check_writable, write_text
-    goal_mode = check_task(task, goal_mode)
+    goal_mode = check_task(task, goal_mode, run_agent_kind(run_dir))
     check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps, videos=videos)
     if check_split(split) != "val" and episodes_path:
         raise ValueError(f"--split {split} picks the generated episodes of the run's own houses: drop it or --episodes")
@@ -570,7 +582,7 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     check_writable(out_dir)  # a read-only run folder is found before anything is loaded or compiled
     run = policy_lib.load_policy(run_dir, step)
     prep = prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
-                   cache_dir=cache_dir, split=split)
+                   cache_dir=cache_dir, split=split, object_template=object_template)
     stem = os.path.join(out_dir, f"{task}-{goal_mode}" + ("" if split == "val" else f"-{split}"))
     name = str(run.agent_cfg.kind)
     methods = {name: (run.policy, run.params)}

@@ -53,11 +53,11 @@ def plot(rows: list[dict], path: str, title: str) -> None:
 
 def sweep(run_dir: str, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
           seeds: int = 1, num_envs: int | None = None, deterministic: bool = False, max_steps: int | None = None,
-          cache_dir: str = ".cache", progress: bool = True) -> dict:
+          cache_dir: str = ".cache", progress: bool = True, object_template: str | None = None) -> dict:
     """Evaluate every checkpoint of `run_dir` on `task` (module docstring); a damaged checkpoint is
     reported and skipped, the others are still evaluated and written. Returns {rows, best, damaged
     ({step: message}), csv, png, best_file, table}."""
-    goal_mode = ev.check_task(task, goal_mode)
+    goal_mode = ev.check_task(task, goal_mode, ev.run_agent_kind(run_dir))
     ev.check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps)
     stem = os.path.join(run_dir, "eval", f"sweep-{task}-{goal_mode}")
     rows, damaged, prep, clip = [], {}, None, None
@@ -70,7 +70,7 @@ def sweep(run_dir: str, task: str, *, episodes_path: str | None = None, goal_mod
             continue
         if prep is None:  # the first readable checkpoint sets up the episodes
             prep = ev.prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
-                              cache_dir=cache_dir)
+                              cache_dir=cache_dir, object_template=object_template)
             clip = run.clip
             os.makedirs(os.path.dirname(stem), exist_ok=True)
         summary, _ = ev.run_methods(prep, {"agent": (run.policy, run.params)}, seeds=seeds, num_envs=num_envs,

@@ -12,10 +12,14 @@ TASK_NOTES = {"imagenav": "goal image from the agent's own camera; success withi
               "instancenav_image": "goal image from a camera unlike the agent's; one instance; 0.1 m",
               "instancenav_text": "intrinsic + extrinsic description; one instance; 0.1 m"}
 GOAL_MODES = ("sei", "text", "nearest")
+# A text goal's mode when none is given follows the run's method: ZSON's protocol embeds the raw
+# text (its Table 5 row "ZSON+SEI" is then a choice, --goal-mode sei); PSL expands it (SEI).
+METHOD_GOAL_MODE = {"zson": "text"}
 
 
-def check_task(task: str, goal_mode: str | None = None) -> str:
-    """The goal mode used for `task` ('image' for image goals); ValueError naming a bad value, or a
+def check_task(task: str, goal_mode: str | None = None, agent_kind: str | None = None) -> str:
+    """The goal mode used for `task` ('image' for image goals; for text goals `goal_mode`, else the
+    method's, METHOD_GOAL_MODE for `agent_kind`, default 'sei'); ValueError naming a bad value, or a
     goal mode given for an image-goal task."""
     if task not in TASKS:
         raise ValueError(f"task = {task!r}: expected one of {tuple(TASKS)}")
@@ -25,7 +29,7 @@ def check_task(task: str, goal_mode: str | None = None) -> str:
             raise ValueError(f"--goal-mode {goal_mode}: task {task} has an image goal; goal modes are for the "
                              f"text-goal tasks {text_tasks}")
         return "image"
-    goal_mode = goal_mode or "sei"
+    goal_mode = goal_mode or METHOD_GOAL_MODE.get(agent_kind, "sei")
     if goal_mode not in GOAL_MODES:
         raise ValueError(f"goal mode = {goal_mode!r}: expected one of {GOAL_MODES} for the text task {task}")
     return goal_mode

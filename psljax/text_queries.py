@@ -1,8 +1,8 @@
 """Text goal queries for zero-shot evaluation (paper Sec. 4.4 and supplementary G).
 
-ObjectNav: the CLIP text embedding of the category through a prompt template (default
-"Find a {object}.", the paper's instruction; the supplementary encodes the bare "{object}", which
-the template "{object}" reproduces). Category ids are spoken as words: `tv_monitor` -> "tv monitor".
+ObjectNav: the CLIP text embedding of the category through a prompt template (default the bare
+"{object}", as ZSON's and PSL's code embed it; the paper's instruction is "Find a {object}.",
+`eval.py --object-template`). Category ids are spoken as words: `tv_monitor` -> "tv monitor".
 
 InstanceNav text goals: the intrinsic description is parsed into attribute-noun bindings
 ("a beige leather sofa near ..." -> "beige leather sofa"), and the query is
@@ -27,7 +27,7 @@ import numpy as np
 
 from envs.scene import COLOR_NAMES, MATERIALS, OBJECT_CATEGORIES, ROOM_TYPES, SIZES
 
-DEFAULT_OBJECT_TEMPLATE = "Find a {object}."
+DEFAULT_OBJECT_TEMPLATE = "{object}"  # the bare category name, as ZSON and PSL embed it
 EncodeText = Callable[[Sequence[str]], np.ndarray]  # list of n strings -> (n, D) text embeddings
 
 SIZE_WORDS = SIZES + ("big", "tiny", "huge", "tall", "short", "long", "wide", "narrow", "little")

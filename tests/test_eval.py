@@ -352,6 +352,13 @@ def test_bad_tasks_and_datasets_fail_clearly(tmp_path, agent, data_dir):
         ev.check_task("pointnav")
     with pytest.raises(ValueError, match="goal mode = 'clip'"):
         ev.check_task("objectnav", "clip")
+    # a text goal's default mode is the method's: ZSON's raw text embedding, PSL's SEI
+    assert [ev.check_task("objectnav", None, k) for k in ("zson", "psl", None)] == ["text", "sei", "sei"]
+    assert ev.check_task("instancenav_text", "sei", "zson") == "sei" and ev.check_task("imagenav", None, "zson") == "image"
+    zson_run = tmp_path / "zson-run"
+    zson_run.mkdir()
+    (zson_run / "config.json").write_text('{"agent": {"kind": "zson"}}')
+    assert ev.run_agent_kind(str(zson_run)) == "zson" and ev.run_agent_kind(str(tmp_path / "none")) is None
     with pytest.raises(ValueError, match="holds objectnav episodes; task imagenav needs a imagenav dataset"):
         ev.prepare(agent, "imagenav", episodes_path=str(data_dir / "objectnav" / "val.json.gz"))
     import dataclasses

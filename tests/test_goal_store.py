@@ -250,9 +250,10 @@ def test_text_queries_match_open_clip(tiny_clip):
                                tagger="rules")
     a, b = torch_text(model, ["small red plastic chair", "next to a blue bed in the bedroom"])
     np.testing.assert_allclose(z, (a + b) / 2, atol=1e-4)
-    zs = tq.object_text_query(encode, ["chair", "tv_monitor"])
+    zs = tq.object_text_query(encode, ["chair", "tv_monitor"])  # the bare name, as ZSON and PSL embed it
+    np.testing.assert_allclose(zs, torch_text(model, ["chair", "tv monitor"]), atol=1e-4)
+    zs = tq.object_text_query(encode, ["chair", "tv_monitor"], "Find a {object}.")  # the paper's instruction
     np.testing.assert_allclose(zs, torch_text(model, ["Find a chair.", "Find a tv monitor."]), atol=1e-4)
-    assert tq.object_text_query(encode, "bed", "{object}").shape == (32,)
 
 
 def test_pilot_shares_vs_numpy():

@@ -201,8 +201,8 @@ def test_bindings_text_and_prompts():
     assert tq.bindings_text("It is a beige leather sofa with wooden legs.", "rules") == \
         "beige leather sofa, wooden legs"
     assert tq.bindings_text("is of", "rules") == "is of"
-    assert tq.object_prompt("tv_monitor") == "Find a tv monitor."
-    assert tq.object_prompt("tv_monitor", "{object}") == "tv monitor"
+    assert tq.object_prompt("tv_monitor") == "tv monitor"
+    assert tq.object_prompt("tv_monitor", "Find a {object}.") == "Find a tv monitor."
     with pytest.raises(ValueError, match="placeholder"):
         tq.object_prompt("bed", "Find a thing.")
     with pytest.raises(ValueError, match="tagger"):
