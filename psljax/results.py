@@ -1,0 +1,109 @@
+"""Results over training seeds, with intervals: the tables of docs/RESULTS.md and the model cards.
+
+Each run folder's eval report `eval/<task>-<goal_mode>.json` (written by eval.py) holds one row
+per (method, evaluation seed, episode) under "episodes". Runs of one recipe that differ in their training seed, all
+evaluated on the same episodes, stack into a matrix (R rows = runs x evaluation seeds, E episodes).
+The figure is its mean; its 95 % interval comes from a two-way bootstrap: rows (seeds) and
+episodes are resampled with replacement, independently, and the interval is the 2.5th and 97.5th
+percentile of the resampled means. Per-category rows use the episodes of that category.
+
+  python -m psljax.results --task objectnav-sei runs/psl-s0 runs/psl-s1 runs/psl-s2
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Sequence
+
+import numpy as np
+
+from envs.cli import cli
+
+PERCENT = ("success", "spl", "soft_spl")
+
+
+def bootstrap_ci(values: np.ndarray, num_samples: int = 2000, seed: int = 0,
+                 level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high) of values (R, E): the mean over all cells and the `level` interval of a
+    two-way bootstrap over rows (seeds) and columns (episodes)."""
+    v = np.asarray(values, np.float64)
+    if v.ndim != 2 or 0 in v.shape:
+        raise ValueError(f"bootstrap_ci: values must be (seeds, episodes) with both > 0, got shape {v.shape}")
+    rng = np.random.default_rng(seed)
+    r, e = v.shape
+    rows = rng.integers(0, r, (num_samples, r))
+    cols = rng.integers(0, e, (num_samples, e))
+    # mean of v[rows][:, cols] = mean over the chosen rows of each row's mean over the chosen columns
+    col_counts = np.stack([np.bincount(c, minlength=e) for c in cols]) / e           # (B, E)
+    row_means = col_counts @ v.T                                                      # (B, R)
+    means = np.take_along_axis(row_means, rows, axis=1).mean(1)
+    a = (1 - level) / 2
+    low, high = np.quantile(means, [a, 1 - a])
+    return float(v.mean()), float(low), float(high)
+
+
+def read_episodes(run_dirs: Sequence[str], task_mode: str, method: str | None = None) -> dict:
+    """{'ids': episode ids (E,), 'category': (E,), metric: (R, E)} for `method` (default: the
+    run's own agent, the first method of each file) of every run's
+    eval/<task_mode>.json report; ValueError naming the file whose episodes differ."""
+    rows, ids, cats = {}, None, None
+    for run in run_dirs:
+        path = os.path.join(run, "eval", f"{task_mode}.json")
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"{path}: no such file (run `python eval.py --run {run} --task ...` first)")
+        with open(path) as f:
+            lines = json.load(f)["episodes"]
+        name = method or (lines[0]["method"] if lines else None)
+        by_seed: dict[int, list] = {}
+        for ep in lines:
+            if ep["method"] == name:
+                by_seed.setdefault(int(ep["seed"]), []).append(ep)
+        if not by_seed:
+            raise ValueError(f"{path}: no episodes of method {name!r}")
+        for seed, eps in sorted(by_seed.items()):
+            these = [str(ep["episode_id"]) for ep in eps]
+            if ids is None:
+                ids, cats = these, [ep.get("category") for ep in eps]
+            elif these != ids:
+                raise ValueError(f"{path} (seed {seed}): its episodes are not those of {run_dirs[0]}: "
+                                 "every run must be evaluated on the same dataset")
+            for m in PERCENT + ("distance_to_goal", "num_steps"):
+                rows.setdefault(m, []).append([float(ep[m]) * (100.0 if m in PERCENT else 1.0) for ep in eps])
+    return {"ids": np.array(ids), "category": np.array(cats, dtype=object), **{m: np.array(v) for m, v in rows.items()}}
+
+
+def table(data: dict, metrics: Sequence[str] = ("success", "spl"), per_category: bool = True) -> str:
+    """Markdown: overall and per-category mean (95 % CI) of `metrics` (percent)."""
+    lines = ["| rows | episodes | " + " | ".join(f"{m} % (95 % CI)" for m in metrics) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in metrics) + " |"]
+
+    def row(label, mask):
+        cells = []
+        for m in metrics:
+            mean, lo, hi = bootstrap_ci(data[m][:, mask])
+            cells.append(f"{mean:.1f} ({lo:.1f}-{hi:.1f})")
+        lines.append(f"| {label} | {int(mask.sum())} | " + " | ".join(cells) + " |")
+    row(f"all ({data['success'].shape[0]} seed rows)", np.ones(len(data["ids"]), bool))
+    cats = data["category"]
+    if per_category and any(c is not None for c in cats):
+        for c in sorted({c for c in cats if c is not None}):
+            row(c, cats == c)
+    return "\n".join(lines)
+
+
+@cli
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m psljax.results", description=__doc__.split("\n")[0])
+    p.add_argument("runs", nargs="+", help="run folders of one recipe (training seeds), evaluated alike")
+    p.add_argument("--task", required=True, help="<task>-<goal_mode>, e.g. objectnav-sei or imagenav-image")
+    p.add_argument("--method", default=None, help="row of the eval files (default: the run's agent)")
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    out = table(read_episodes(args.runs, args.task, args.method))
+    print(out)
+    return out
+
+
+if __name__ == "__main__":
+    main()

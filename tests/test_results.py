@@ -1,0 +1,64 @@
+"""psljax.results: the two-way bootstrap over seeds and episodes, and reading eval reports."""
+import json
+
+import numpy as np
+import pytest
+
+from psljax import results
+
+
+def test_bootstrap_ci_mean_and_limits():
+    mean, lo, hi = results.bootstrap_ci(np.full((3, 50), 7.0))
+    assert (mean, lo, hi) == pytest.approx((7.0, 7.0, 7.0))
+    with pytest.raises(ValueError, match="shape"):
+        results.bootstrap_ci(np.zeros((0, 4)))
+
+
+def test_bootstrap_ci_matches_a_resampling_loop():
+    """The vectorised resampling equals the plain loop: pick rows and columns, take the mean."""
+    rng = np.random.default_rng(3)
+    v = rng.random((4, 30)) * 100
+    mean, lo, hi = results.bootstrap_ci(v, num_samples=500, seed=5)
+    loop_rng = np.random.default_rng(5)
+    rows, cols = loop_rng.integers(0, 4, (500, 4)), loop_rng.integers(0, 30, (500, 30))
+    means = [v[r][:, c].mean() for r, c in zip(rows, cols)]
+    assert mean == pytest.approx(v.mean())
+    assert (lo, hi) == pytest.approx(tuple(np.quantile(means, [0.025, 0.975])))
+
+
+def test_bootstrap_ci_covers_a_bernoulli_rate():
+    """Independent Bernoulli(0.3) cells: the interval holds 0.3 and is about as wide as the
+    binomial normal approximation (seeds and episodes carry no structure here)."""
+    v = (np.random.default_rng(0).random((3, 400)) < 0.3) * 100.0
+    mean, lo, hi = results.bootstrap_ci(v)
+    assert lo < 30 < hi
+    approx = 2 * 1.96 * np.sqrt(0.3 * 0.7 / v.size) * 100
+    assert 0.7 * approx < hi - lo < 1.6 * approx
+
+
+def write_report(run, episodes):
+    (run / "eval").mkdir(parents=True)
+    (run / "eval" / "objectnav-sei.json").write_text(json.dumps({"episodes": episodes}))
+
+
+def ep(method, seed, i, success, cat):
+    return {"method": method, "seed": seed, "episode_id": str(i), "category": cat, "success": success,
+            "spl": success * 0.5, "soft_spl": 0.1, "distance_to_goal": 1.0, "num_steps": 10.0}
+
+
+def test_read_runs_and_table(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_report(a, [ep("psl", s, i, float(i % 2), "bed" if i < 2 else "sofa") for s in (0, 1) for i in range(4)]
+                 + [ep("random", 0, i, 0.0, "bed") for i in range(4)])
+    write_report(b, [ep("psl", 0, i, 1.0, "bed" if i < 2 else "sofa") for i in range(4)])
+    data = results.read_episodes([str(a), str(b)], "objectnav-sei")
+    assert data["success"].shape == (3, 4) and data["success"].mean() == pytest.approx(100 * 8 / 12)
+    out = results.main([str(a), str(b), "--task", "objectnav-sei"])
+    assert "| all (3 seed rows) | 4 | 66.7" in out and "| bed | 2 |" in out and "| sofa | 2 |" in out
+    assert "0.0 (0.0-0.0)" in results.table(results.read_episodes([str(a)], "objectnav-sei", "random"))
+    c = tmp_path / "c"
+    write_report(c, [ep("psl", 0, i + 10, 1.0, "bed") for i in range(4)])
+    with pytest.raises(ValueError, match="not those of"):
+        results.read_episodes([str(a), str(c)], "objectnav-sei")
+    with pytest.raises(FileNotFoundError, match="python eval.py --run"):
+        results.read_episodes([str(tmp_path / "none")], "objectnav-sei")
