@@ -321,10 +321,6 @@ def pointgoal(agent_xy, agent_yaw, goal_xy):
     return jnp.stack([jnp.linalg.norm(d, axis=-1), jnp.cos(phi), jnp.sin(phi)], -1).astype(jnp.float32)
 
 
-def _to_uint8(rgb):
-    return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)
-
-
 def _where(cond, a, b):
     """Trees a where cond else b; cond () or (B,), broadcast over each leaf's trailing axes."""
     cond = jnp.asarray(cond)
@@ -426,13 +422,13 @@ class NavEnv(brax.envs.base.Env):
         ep = state.episode
         rgb, depth = self._render_batch(ep.house, state.agent_xy, state.agent_yaw, state.camera_pitch,
                                         self.camera.hfov_deg)
-        obs = {"rgb": _to_uint8(rgb), "depth": depth[..., None],
+        obs = {"rgb": render.to_uint8(rgb), "depth": depth[..., None],
                "goal": self.source.goal_embedding(ep.house, ep.goal, ep.view),
                "pointgoal": pointgoal(state.agent_xy, state.agent_yaw, ep.goal_xy)}
         if self.goal_rgb:
             goal_rgb = self.source.goal_image(ep.goal)
             if goal_rgb is None:
-                goal_rgb = _to_uint8(self._render_batch(ep.house, ep.goal_xy, ep.goal_yaw, ep.goal_pitch,
+                goal_rgb = render.to_uint8(self._render_batch(ep.house, ep.goal_xy, ep.goal_yaw, ep.goal_pitch,
                                                         GOAL_VIEW_HFOV_DEG)[0])
             obs["goal_rgb"] = goal_rgb
         return state.replace(obs=obs)

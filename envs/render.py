@@ -651,11 +651,17 @@ def cast_rays(scene: Scene | PackedScene, position, yaw, pitch, *, height: int, 
     return depth[0], prim_id[0]
 
 
+def to_uint8(rgb) -> jax.Array:
+    """Frames in [0, 1] (any shape) -> uint8, round(clip(rgb) * 255): the one 8-bit conversion
+    (observations, goal images, videos, PNGs, VLM data)."""
+    return jnp.round(jnp.clip(jnp.asarray(rgb, jnp.float32), 0.0, 1.0) * 255.0).astype(jnp.uint8)
+
+
 def save_png(path: str, rgb) -> None:
     """Write an RGB frame (H, W, 3) in [0, 1] as an 8-bit PNG."""
     import imageio.v3 as iio
 
-    iio.imwrite(path, (np.clip(np.asarray(rgb), 0, 1) * 255 + 0.5).astype(np.uint8))
+    iio.imwrite(path, np.asarray(to_uint8(rgb)))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -42,6 +42,7 @@ from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.physics import MOVE_FORWARD, NUM_ACTIONS, STOP
 from envs.scene import Scene, stack_scenes
 from psljax import policy as policy_lib
+from psljax.goal_store import l2_normalize
 from psljax.policy import Policy, RunPolicy
 from psljax.tasks import GOAL_MODES, TASK_NOTES, TASKS, check_task, success_distance  # noqa: F401  (eval.py's names)
 
@@ -289,11 +290,6 @@ def markdown_table(task: str, goal_mode: str, rows: dict) -> str:
     return "\n".join(lines)
 
 
-def unit(x) -> np.ndarray:
-    x = np.asarray(x, np.float32)
-    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
-
-
 def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, batch: int = 16) -> np.ndarray:
     """Goal images (E, size, size, 3) float32 in [0, 1] of every episode's goal camera, rendered in
     batches of one HFOV (the renderer compiles once per HFOV)."""
@@ -430,11 +426,12 @@ def goal_embeddings(run: RunPolicy, task: str, goal_mode: str, eps: list[dict], 
     if TASKS[task][1] == "image":
         images = goal_images(scenes, ev, int(run.config.store.image_size))
         embed = jax.jit(lambda p, x: encode_image(run.clip, p, x))
-        return unit(np.concatenate([np.asarray(embed(run.clip.params["image"], images[i:i + 64]))
-                                    for i in range(0, len(images), 64)]))
+        z = np.concatenate([np.asarray(embed(run.clip.params["image"], images[i:i + 64]))
+                            for i in range(0, len(images), 64)])
+        return np.asarray(l2_normalize(z))
     query = text_queries(run, task, eps, object_template)
     if goal_mode == "text":
-        return unit(query)
+        return np.asarray(l2_normalize(query))
     temperature = experiment.store_settings(run.config, run.clip).temperature
     bank = support_bank(run, cache_dir)
     return np.asarray(sb.retrieve_goal(bank, query, temperature, nearest=goal_mode == "nearest"))
@@ -487,7 +484,7 @@ def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal
     goal_rgb = None
     if "goal_rgb" in run.agent_cfg.inputs:
         rgb = goal_images(scenes, ev, int(run.config.env.image_size))
-        goal_rgb = np.round(rgb * 255).astype(np.uint8)
+        goal_rgb = np.asarray(render.to_uint8(rgb))
     max_steps = run.config.env.max_steps if max_steps is None else max_steps
     settings = EvalSettings(max_steps=int(max_steps),
                             camera=experiment.camera_config(run.config))

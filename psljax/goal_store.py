@@ -62,8 +62,8 @@ def view_entropy(view_emb: jax.Array, text_emb: jax.Array, temperature: float = 
     if view_emb.shape[-1] != text_emb.shape[1]:
         raise ValueError(f"view_entropy: view dim {view_emb.shape[-1]} != text dim {text_emb.shape[1]}")
     check_temperature(temperature, "view_entropy")
-    v = _unit(view_emb)
-    q = _unit(text_emb)
+    v = l2_normalize(view_emb)
+    q = l2_normalize(text_emb)
     return categorical.entropy(categorical.log_probs(temperature * (v @ q.T))) / math.log(text_emb.shape[0])
 
 
@@ -80,9 +80,10 @@ def clip_temperature(clip) -> float:
     return float(np.exp(np.asarray(clip.params["logit_scale"])))
 
 
-def _unit(x: jax.Array) -> jax.Array:
+def l2_normalize(x, eps: float = 1e-12) -> jax.Array:
+    """x / max(||x||, eps) along the last axis, float32: psljax's one L2 normalisation."""
     x = jnp.asarray(x, jnp.float32)
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
 
 
 def select_views(entropy: jax.Array, k: int) -> jax.Array:
@@ -309,7 +310,7 @@ def keep_goal_views(view_emb, yaw, pitch, text_emb, settings: StoreSettings) -> 
     `num_keep` lowest-entropy views (Eq. 1), lowest first; without, every candidate (ZSON's 4).
     Returns embeddings (G, V, D) float16 L2-normalised, yaw, pitch, entropy (G, V) float32.
     """
-    view_emb = _unit(view_emb)
+    view_emb = l2_normalize(view_emb)
     entropy = view_entropy(view_emb, jnp.asarray(text_emb), settings.temperature)
     idx = (select_views(entropy, settings.num_keep) if settings.gvs
            else jnp.broadcast_to(jnp.arange(entropy.shape[-1]), entropy.shape))
@@ -441,7 +442,7 @@ def pilot_shares(view_emb, class_emb) -> np.ndarray:
     """Zero-shot CLIP classification of views: the share (K,) of view_emb (..., D) whose highest
     cosine among class_emb (K, D) is each class (Fig. II: the 6 categories plus "wall", "room")."""
     view_emb = np.asarray(view_emb, np.float32).reshape(-1, np.shape(view_emb)[-1])
-    cls = np.asarray(_unit(view_emb) @ _unit(class_emb).T).argmax(axis=1)
+    cls = np.asarray(l2_normalize(view_emb) @ l2_normalize(class_emb).T).argmax(axis=1)
     return np.bincount(cls, minlength=np.shape(class_emb)[0]) / max(len(cls), 1)
 
 

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.timing import timed
-from psljax.goal_store import check_temperature, load_checked_npz, save_checked_npz
+from psljax.goal_store import check_temperature, l2_normalize, load_checked_npz, save_checked_npz
 
 PAPER_THRESHOLD = 0.8        # lambda of Sec. 4.4
 DEFAULT_CAPACITY = 100_000   # about the 0.1M vectors the paper ends with (best in its Fig. VI)
@@ -70,11 +70,6 @@ def empty_bank(capacity: int, dim: int, *, threshold: float = PAPER_THRESHOLD, c
                        count=jnp.int32(0), threshold=float(threshold), clip_id=clip_id)
 
 
-def _l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
-    x = x.astype(jnp.float32)
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
-
-
 @functools.partial(jax.jit, static_argnames=("active",))
 def _add_chunk(bank: SupportBank, candidates: jax.Array, valid: jax.Array, active: int) -> SupportBank:
     """Offer (M, D) candidates to the bank in order; `valid` (M,) marks real rows (not padding);
@@ -84,7 +79,7 @@ def _add_chunk(bank: SupportBank, candidates: jax.Array, valid: jax.Array, activ
     then resolved in candidate order by a scan over the (M, M) similarity matrix, so the result
     equals offering the candidates one at a time.
     """
-    cand = _l2_normalize(candidates).astype(bank.embeddings.dtype)
+    cand = l2_normalize(candidates).astype(bank.embeddings.dtype)
     c32 = cand.astype(jnp.float32)
     to_bank = jnp.einsum("md,nd->mn", cand, bank.embeddings[:active], preferred_element_type=jnp.float32)
     member = bank.mask[None, :active]
@@ -193,7 +188,7 @@ def semantic_expansion(query: jax.Array, bank: jax.Array, temperature: float, ma
     if chunk_size is not None and chunk_size < 1:
         raise ValueError(f"semantic_expansion: chunk_size = {chunk_size} must be >= 1 (or None)")
     lead = query.shape[:-1]
-    q = _l2_normalize(query.reshape(-1, d)).astype(bank.dtype)
+    q = l2_normalize(query.reshape(-1, d)).astype(bank.dtype)
     c = n if chunk_size is None else min(int(chunk_size), n)
     mask = jnp.ones((n,), bool) if mask is None else mask
 
@@ -227,7 +222,7 @@ def nearest_neighbour(query: jax.Array, bank: jax.Array, mask: jax.Array | None 
     d = bank.shape[1]
     if query.shape[-1] != d:
         raise ValueError(f"nearest_neighbour: query dim {query.shape[-1]} != bank dim {d}")
-    cos = _l2_normalize(query) @ _l2_normalize(bank).T
+    cos = l2_normalize(query) @ l2_normalize(bank).T
     if mask is not None:
         cos = jnp.where(mask, cos, -jnp.inf)
     return bank[jnp.argmax(cos, axis=-1)].astype(jnp.float32)
@@ -237,7 +232,7 @@ def nearest_neighbour(query: jax.Array, bank: jax.Array, mask: jax.Array | None 
 def _retrieve(query, embeddings, mask, temperature, nearest, chunk_size):
     z = (nearest_neighbour(query, embeddings, mask) if nearest
          else semantic_expansion(query, embeddings, temperature, mask, chunk_size=chunk_size))
-    return _l2_normalize(z)
+    return l2_normalize(z)
 
 
 def retrieve_goal(bank: SupportBank, query, temperature: float, *, nearest: bool = False,
@@ -304,7 +299,7 @@ def benchmark(num_bank: int = 100_000, dim: int = 1024, batch_sizes=(1, 16, 64, 
     a streaming implementation can reach.
     """
     key_b, key_q = jax.random.split(jax.random.PRNGKey(0))
-    bank = _l2_normalize(jax.random.normal(key_b, (num_bank, dim))).astype(dtype)
+    bank = l2_normalize(jax.random.normal(key_b, (num_bank, dim))).astype(dtype)
     mask = jnp.ones((num_bank,), bool)
     fn = jax.jit(functools.partial(semantic_expansion, temperature=100.0, chunk_size=chunk_size))
     bank_bytes = num_bank * dim * jnp.dtype(dtype).itemsize

@@ -161,10 +161,11 @@ def clip_text_encoder(clip) -> EncodeText:
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
+    from psljax.goal_store import l2_normalize
     x = np.asarray(x, np.float32)
     if not np.all(np.isfinite(x)):
         raise ValueError("text embedding holds non-finite values")
-    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+    return np.asarray(l2_normalize(x))
 
 
 def object_prompt(category: str, template: str = DEFAULT_OBJECT_TEMPLATE) -> str:

@@ -28,7 +28,7 @@ def agent_views(prep, trajectory: dict, e: int, steps: int) -> np.ndarray:
     rgb, _ = render.render_batch(prep.dataset.houses.packed, house, position, trajectory["yaw"][:, e],
                                  trajectory["pitch"][:, e], height=cam.height, width=cam.width,
                                  hfov_deg=cam.hfov_deg, max_depth=cam.max_depth)
-    return np.round(np.clip(np.asarray(rgb[:steps + 1]), 0, 1) * 255).astype(np.uint8)
+    return np.asarray(render.to_uint8(rgb[:steps + 1]))
 
 
 def goal_panel(prep, e: int):

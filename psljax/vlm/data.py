@@ -17,7 +17,7 @@ from typing import NamedTuple
 import numpy as np
 
 from envs import episodes
-from envs.render import render_batch
+from envs.render import render_batch, to_uint8
 from envs.scene import STRUCTURE, Scene, SceneObject, generate_house, stack_scenes
 
 AGENT_HFOV = 79.0            # deg, the agent's camera (REFERENCE.md)
@@ -176,7 +176,7 @@ def _render(packed, idx, position, yaw, pitch, size: int, hfov_deg: float, chunk
     for s in range(0, n + pad, chunk):
         rgb, _, prim = render_batch(packed, *(a[s:s + chunk] for a in arrays), height=size, width=size,
                                     hfov_deg=hfov_deg, return_ids=True)
-        rgbs.append(np.round(np.asarray(rgb) * 255).astype(np.uint8))
+        rgbs.append(np.asarray(to_uint8(rgb)))
         prims.append(np.asarray(prim))
     return np.concatenate(rgbs)[:n], np.concatenate(prims)[:n]
 
