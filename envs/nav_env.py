@@ -288,7 +288,7 @@ def random_goal_views(space: EpisodeSpace, num_views: int, dim: int, seed: int =
     emb = rng.standard_normal((s, g, num_views, dim)).astype(np.float32)
     emb /= np.linalg.norm(emb, axis=-1, keepdims=True)
     yaw = rng.uniform(-np.pi, np.pi, (s, g, 1)) + 2 * np.pi * np.arange(num_views) / num_views
-    yaw = np.mod(yaw + np.pi, 2 * np.pi) - np.pi
+    yaw = physics.wrap_angle(yaw)
     return GoalViews(embedding=emb.astype(np.float16), yaw=yaw.astype(np.float32),
                      pitch=np.zeros((s, g, num_views), np.float32), valid=np.ones((s, g, num_views), bool))
 

@@ -151,8 +151,9 @@ def in_collision(mjx_model: mjx.Model, geoms: WorldGeoms, xy: jax.Array) -> jax.
     return contact_distance(mjx_model, geoms, xy) < 0.0
 
 
-def _wrap(angle: jax.Array) -> jax.Array:
-    return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
+def wrap_angle(angle):
+    """Angle(s) into [-pi, pi) rad, for NumPy and JAX arrays alike: the one angle wrap."""
+    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 def move_agent(mjx_model: mjx.Model, geoms: WorldGeoms, pose: AgentPose, action: jax.Array,
@@ -175,7 +176,7 @@ def move_agent(mjx_model: mjx.Model, geoms: WorldGeoms, pose: AgentPose, action:
     xy = jnp.where(forward & ~collided, proposed, pose.xy)
     turn = (action == TURN_LEFT).astype(jnp.float32) - (action == TURN_RIGHT).astype(jnp.float32)
     tilt = (action == LOOK_UP).astype(jnp.float32) - (action == LOOK_DOWN).astype(jnp.float32)
-    yaw = jnp.where(turn != 0, _wrap(pose.yaw + math.radians(agent.turn_deg) * turn), pose.yaw)
+    yaw = jnp.where(turn != 0, wrap_angle(pose.yaw + math.radians(agent.turn_deg) * turn), pose.yaw)
     limit = math.radians(agent.pitch_limit_deg)
     pitch = jnp.clip(pose.pitch + math.radians(agent.tilt_deg) * tilt, -limit, limit)
     return AgentPose(xy=xy, yaw=yaw, pitch=pitch), collided

@@ -37,6 +37,7 @@ import numpy as np
 
 from envs.cli import cli
 from envs.config import GOAL_VIEW_HFOV_DEG, AgentConfig
+from envs.physics import wrap_angle
 from envs.scene import GOAL_CATEGORIES
 from psljax import categorical
 
@@ -102,10 +103,6 @@ def view_grid(num_yaws: int = NUM_YAWS, pitches_deg: Sequence[float] = PRR_PITCH
     yaw = np.tile(np.arange(num_yaws) * (2 * np.pi / num_yaws), len(pitches_deg))
     pitch = np.repeat(np.radians(np.asarray(pitches_deg, np.float64)), num_yaws)
     return yaw.astype(np.float32), pitch.astype(np.float32)
-
-
-def _wrap(angle):
-    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 # ----------------------------------------------------------------------------------------------
@@ -355,7 +352,7 @@ def build_house_store(scene, goal_xy, embed: Callable, text_emb, settings: Store
     goal_xy = np.asarray(goal_xy, np.float32).reshape(-1, 2)
     g = len(goal_xy)
     offsets, pitches = settings.candidate_views()
-    yaw = _wrap(base_yaws(scene.seed, g)[:, None] + offsets[None, :]).astype(np.float32)
+    yaw = wrap_angle(base_yaws(scene.seed, g)[:, None] + offsets[None, :]).astype(np.float32)
     pitch = np.broadcast_to(pitches, yaw.shape).astype(np.float32)
     position = np.concatenate([np.repeat(goal_xy[:, None], len(offsets), 1),
                                np.full(yaw.shape + (1,), settings.camera_height, np.float32)], -1)
