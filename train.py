@@ -19,7 +19,7 @@ import sys
 from ml_collections import ConfigDict
 
 from envs.cli import cli
-from psljax.recipes import DEFAULT_CONFIG, apply_overrides, load_config_file
+from psljax.recipes import DEFAULT_CONFIG, apply_overrides, load_config_file, parse_with_overrides
 from psljax.training import train
 
 
@@ -32,8 +32,7 @@ def parse_args(argv: list[str]):
     p.add_argument("--resume", default="", metavar="RUN_DIR", help="continue this run from its latest checkpoint")
     p.add_argument("--cache-dir", default=".cache", help="where goal-view stores built on the fly are kept")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still printed)")
-    overrides = [a for a in argv if a.startswith("--config.")]
-    args = p.parse_args([a for a in argv if not a.startswith("--config.")])
+    args, overrides = parse_with_overrides(p, argv)
     if args.resume:
         given = [f"--{k}" for k in ("config", "name", "workdir") if getattr(args, k) is not None]
         if given:

@@ -34,9 +34,8 @@ def main(argv=None) -> dict:
     p.add_argument("--cache-dir", default=".cache")
     p.add_argument("--json", default="", help="also write the figures to this file")
     p.add_argument("--random-clip", action="store_true", help="random CLIP weights (clip.pretrained=None; offline)")
-    args = p.parse_args([a for a in argv if not a.startswith("--config.")])
-    config = recipes.apply_overrides(recipes.load_config_file(args.config),
-                                     [a for a in argv if a.startswith("--config.")])
+    args, overrides = recipes.parse_with_overrides(p, argv)
+    config = recipes.apply_overrides(recipes.load_config_file(args.config), overrides)
     if args.num_envs:
         config.ppo.num_envs = args.num_envs
     if args.random_clip:

@@ -37,7 +37,7 @@ import numpy as np
 import tqdm
 
 from envs import episodes as episodes_lib
-from envs import goal_pools, nav_env, render
+from envs import nav_env, render
 from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.physics import MOVE_FORWARD, NUM_ACTIONS, STOP
 from envs.scene import Scene, stack_scenes
@@ -394,11 +394,7 @@ def support_bank(run: RunPolicy, cache_dir: str = ".cache"):
     path = os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)
     if os.path.exists(path):
         return sb.load_support_bank(path, clip_id=run.clip.model_id)
-    c = run.config
-    scenes = [experiment.make_house(c, s) for s in experiment.parse_houses(c.env.houses)]
-    space = goal_pools.build_episode_space(scenes, int(c.env.num_goals), int(c.env.goal_seed),
-                                           experiment.task_config(c))
-    store = experiment.goal_store(c, run.clip, space, cache_dir)
+    store = experiment.world(run.config, cache_dir, run.clip)[-1]
     views = int(np.prod(store.embeddings.shape[:-1]))
     return sb.support_bank_from_store(store, capacity=min(sb.DEFAULT_CAPACITY, views))
 

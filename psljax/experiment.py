@@ -101,7 +101,7 @@ def goal_store(config, clip, space, cache_dir: str) -> gs.GoalViewStore:
     for attempt in range(2):
         if not os.path.exists(path):
             gs.build_store(seeds, clip, settings, path, num_goals=int(config.env.num_goals),
-                           make_scene=lambda s: make_house(config, s))
+                           make_scene=lambda s: make_house(config, s), goal_xy=np.asarray(space.goal_xy))
         store = gs.load_goal_store(path, clip_id=clip.model_id, settings=settings)
         try:
             store.goal_views(space)
@@ -118,16 +118,24 @@ def make_house(config, seed: int):
     return generate_house(int(seed), num_rooms=rooms if rooms > 0 else None)
 
 
-def build(config, cache_dir: str = ".cache") -> Experiment:
-    """CLIP, houses, goal-view store and NavEnv for `config` (host work; nothing is compiled), after
-    `config_check.validate`."""
+def world(config, cache_dir: str = ".cache", clip=None) -> tuple:
+    """(CLIP bundle, house seeds, scenes, episode space, goal-view store) of `config`, after
+    `config_check.validate`: host work, the store built under cache_dir if it is missing. clip:
+    the config's VLM when already loaded."""
     validate(config)
     seeds = parse_houses(config.env.houses)
-    clip = load_vlm(config)
-    task = task_config(config)
+    clip = load_vlm(config) if clip is None else clip
     scenes = [make_house(config, s) for s in seeds]
-    space = goal_pools.build_episode_space(scenes, int(config.env.num_goals), int(config.env.goal_seed), task)
-    store = goal_store(config, clip, space, cache_dir)
+    space = goal_pools.build_episode_space(scenes, int(config.env.num_goals), int(config.env.goal_seed),
+                                           task_config(config))
+    return clip, seeds, scenes, space, goal_store(config, clip, space, cache_dir)
+
+
+def build(config, cache_dir: str = ".cache") -> Experiment:
+    """CLIP, houses, goal-view store and NavEnv for `config` (`world`, then the NavEnv; nothing is
+    compiled)."""
+    clip, seeds, scenes, space, store = world(config, cache_dir)
+    task = task_config(config)
     env = nav_env.NavEnv(nav_env.build_houses(scenes), nav_env.ImageNavSampler(space, store.goal_views(space)),
                          reward_type=config.env.reward_type, task=task, agent=AgentConfig(),
                          camera=camera_config(config), goal_rgb=bool(config.env.goal_rgb))
@@ -154,11 +162,10 @@ def _main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m psljax.experiment", description=_main.__doc__.split("\n")[0])
     p.add_argument("--config", default=recipes.DEFAULT_CONFIG)
     p.add_argument("--cache-dir", default=".cache")
-    args = p.parse_args([a for a in argv if not a.startswith("--config.")])
-    config = recipes.apply_overrides(recipes.load_config_file(args.config),
-                                     [a for a in argv if a.startswith("--config.")])
-    ex = build(config, args.cache_dir)
-    print(f"{len(ex.house_seeds)} houses, goal-view store {ex.store.embeddings.shape} under {args.cache_dir}")
+    args, overrides = recipes.parse_with_overrides(p, argv)
+    config = recipes.apply_overrides(recipes.load_config_file(args.config), overrides)
+    _, seeds, _, _, store = world(config, args.cache_dir)
+    print(f"{len(seeds)} houses, goal-view store {store.embeddings.shape} under {args.cache_dir}")
 
 
 if __name__ == "__main__":

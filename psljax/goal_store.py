@@ -381,7 +381,7 @@ def house_goal_points(scene, num_goals: int, goal_seed: int = 0) -> np.ndarray:
 
 def build_store(house_seeds: Sequence[int], clip, settings: StoreSettings, out: str, *, num_goals: int,
                 batch_size: int = 64, make_scene: Callable | None = None, text_emb=None,
-                progress: bool = True) -> list[int]:
+                progress: bool = True, goal_xy=None) -> list[int]:
     """Build (or finish building) the store of `house_seeds` and write it to `out`.
 
     Each house is written as a shard `<out>.shards/house-<seed>.npz` as soon as it is done; a
@@ -389,7 +389,9 @@ def build_store(house_seeds: Sequence[int], clip, settings: StoreSettings, out: 
     interruption builds only the missing houses. A shard with other settings is an error (names
     the fields); an unreadable one is rebuilt. make_scene(seed) -> Scene, default
     `envs.scene.generate_house`; text_emb (C, D) default the CLIP text embeddings of
-    settings.template over settings.categories. Returns the seeds built by this call.
+    settings.template over settings.categories; goal_xy (S, G, 2) m the houses' goal pools in
+    house_seeds order, as the caller's episode space holds them (default: `house_goal_points` of
+    each house, computed here). Returns the seeds built by this call.
     """
     from tqdm import tqdm
 
@@ -404,12 +406,12 @@ def build_store(house_seeds: Sequence[int], clip, settings: StoreSettings, out: 
     os.makedirs(shard_dir, exist_ok=True)
     shard = lambda seed: os.path.join(shard_dir, f"house-{int(seed)}.npz")  # noqa: E731
     built = []
-    for seed in tqdm(list(house_seeds), desc="goal-view store", unit="house", disable=not progress):
+    for i, seed in enumerate(tqdm(list(house_seeds), desc="goal-view store", unit="house", disable=not progress)):
         if _usable_shard(shard(seed), settings, num_goals):
             continue
         scene = make_scene(int(seed))
-        goal_xy = house_goal_points(scene, num_goals, settings.goal_seed)
-        save_goal_store(build_house_store(scene, goal_xy, embed, text_emb, settings, batch_size), shard(seed))
+        points = house_goal_points(scene, num_goals, settings.goal_seed) if goal_xy is None else goal_xy[i]
+        save_goal_store(build_house_store(scene, points, embed, text_emb, settings, batch_size), shard(seed))
         built.append(int(seed))
     save_goal_store(stack_stores([load_goal_store(shard(s), settings=settings) for s in house_seeds]), out)
     return built

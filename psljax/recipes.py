@@ -82,6 +82,13 @@ def _parse_value(text: str, current, key: str):
     return value
 
 
+def parse_with_overrides(parser, argv: list[str]) -> tuple:
+    """(parser's namespace of argv without the --config.<key>=<value> items, those items) for
+    `apply_overrides`: the command lines of train.py, the benchmarks and the store prebuild."""
+    overrides = [a for a in argv if a.startswith("--config.")]
+    return parser.parse_args([a for a in argv if not a.startswith("--config.")]), overrides
+
+
 def apply_overrides(config: ConfigDict, overrides: list[str]) -> ConfigDict:
     """Apply '--config.a.b=value' overrides; an unknown key is an error naming the closest one."""
     valid = flat_keys(config)

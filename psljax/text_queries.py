@@ -26,6 +26,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from envs.scene import COLOR_NAMES, MATERIALS, OBJECT_CATEGORIES, ROOM_TYPES, SIZES
+from psljax.goal_store import l2_normalize
 
 DEFAULT_OBJECT_TEMPLATE = "{object}"  # the bare category name, as ZSON and PSL embed it
 EncodeText = Callable[[Sequence[str]], np.ndarray]  # list of n strings -> (n, D) text embeddings
@@ -161,7 +162,6 @@ def clip_text_encoder(clip) -> EncodeText:
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
-    from psljax.goal_store import l2_normalize
     x = np.asarray(x, np.float32)
     if not np.all(np.isfinite(x)):
         raise ValueError("text embedding holds non-finite values")
