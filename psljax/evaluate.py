@@ -10,13 +10,8 @@ metrics no longer change, and its later actions are recorded as STOP. The agent 
 success distance (ImageNav 1.0 m to the goal position, ObjectNav / InstanceNav 0.1 m to a
 viewpoint), spl, soft_spl, distance_to_goal (m, at the end), num_steps.
 
-Goals, per task (`TASKS`): ImageNav and InstanceNav-image render the goal image of the episode's
-goal camera (ImageNav: the agent's height, HFOV 90; InstanceNav: another height and HFOV) at the
-goal-view store's size and embed it with the run's frozen CLIP image tower, L2-normalised like the
-training goal views; ObjectNav and InstanceNav-text build a CLIP text query
-(`psljax.text_queries`) and turn it into a goal embedding by the goal mode (`GOAL_MODES`):
-'sei' semantic expansion over the support bank (Eq. 3), 'text' the raw text embedding (the
-paper's "without SEI" row), 'nearest' the nearest bank member.
+Goals come from `psljax.goals`: image goals rendered at the episode's goal camera, text goals
+through the goal mode (`GOAL_MODES`: 'sei', 'text', 'nearest').
 
 Randomness: episode e of seed s draws its step-t action with key fold_in(fold_in(key(s), e), t),
 so an episode's actions do not depend on which batch it ran in.
@@ -40,9 +35,9 @@ from envs import episodes as episodes_lib
 from envs import nav_env, render
 from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.physics import MOVE_FORWARD, NUM_ACTIONS, STOP
-from envs.scene import Scene, stack_scenes
+from envs.scene import Scene
+from psljax import goals
 from psljax import policy as policy_lib
-from psljax.goal_store import l2_normalize
 from psljax.policy import Policy, RunPolicy
 from psljax.tasks import GOAL_MODES, TASK_NOTES, TASKS, check_task, success_distance  # noqa: F401  (eval.py's names)
 
@@ -290,24 +285,6 @@ def markdown_table(task: str, goal_mode: str, rows: dict) -> str:
     return "\n".join(lines)
 
 
-def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, batch: int = 16) -> np.ndarray:
-    """Goal images (E, size, size, 3) float32 in [0, 1] of every episode's goal camera, rendered in
-    batches of one HFOV (the renderer compiles once per HFOV)."""
-    packed = stack_scenes(scenes)
-    hfov = np.asarray(ev.camera_hfov_deg)
-    e = len(hfov)
-    out = np.zeros((e, size, size, 3), np.float32)
-    for h in np.unique(hfov):
-        rows = np.flatnonzero(hfov == h)
-        for i in range(0, len(rows), batch):
-            r = rows[i:i + batch]
-            pad = np.concatenate([r, np.full(batch - len(r), r[-1])])  # one shape per HFOV
-            rgb, _ = render.render_batch(packed, ev.house[pad], ev.camera_position[pad], ev.camera_yaw[pad],
-                                         ev.camera_pitch[pad], height=size, width=size, hfov_deg=float(h))
-            out[r] = np.asarray(rgb)[:len(r)]
-    return out
-
-
 # ----------------------------------------------------------------------------------------------
 # Runs: checkpoints, goals and datasets of a run made by train.py.
 
@@ -383,56 +360,6 @@ def default_episodes(run_dir: str, task: str, config, split: str = "val") -> str
     return path
 
 
-def support_bank(run: RunPolicy, cache_dir: str = ".cache"):
-    """The run's support bank: support_bank.npz in the run folder when training saved one, else the
-    bank of the run's goal-view store (the goal views training showed, `support_bank_from_store`,
-    lambda 0.8)."""
-    import os
-
-    from psljax import experiment
-    from psljax import support_bank as sb
-    path = os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)
-    if os.path.exists(path):
-        return sb.load_support_bank(path, clip_id=run.clip.model_id)
-    store = experiment.world(run.config, cache_dir, run.clip)[-1]
-    views = int(np.prod(store.embeddings.shape[:-1]))
-    return sb.support_bank_from_store(store, capacity=min(sb.DEFAULT_CAPACITY, views))
-
-
-def text_queries(run: RunPolicy, task: str, eps: list[dict], object_template: str | None = None) -> np.ndarray:
-    """(E, D) CLIP text queries z_T: ObjectNav prompts of the category (`object_template`, default
-    the bare name), InstanceNav (intrinsic bindings + extrinsic) / 2 (`psljax.text_queries`)."""
-    from psljax import text_queries as tq
-    encode = tq.clip_text_encoder(run.clip)
-    if TASKS[task][0] == "objectnav":
-        cats = sorted({ep["object_category"] for ep in eps})
-        table = dict(zip(cats, tq.object_text_query(encode, cats, object_template or tq.DEFAULT_OBJECT_TEMPLATE)))
-        return np.stack([table[ep["object_category"]] for ep in eps])
-    return np.stack([tq.instance_text_query(encode, ep["attribute_data"]["intrinsic_attributes"],
-                                            ep["attribute_data"]["extrinsic_attributes"]) for ep in eps])
-
-
-def goal_embeddings(run: RunPolicy, task: str, goal_mode: str, eps: list[dict], scenes: list[Scene],
-                    ev: episodes_lib.EvalEpisodes, cache_dir: str = ".cache",
-                    object_template: str | None = None) -> np.ndarray:
-    """(E, D) L2-normalised goal embeddings of the episodes (module docstring)."""
-    from psljax import experiment
-    from psljax import support_bank as sb
-    from psljax.clip import encode_image
-    if TASKS[task][1] == "image":
-        images = goal_images(scenes, ev, int(run.config.store.image_size))
-        embed = jax.jit(lambda p, x: encode_image(run.clip, p, x))
-        z = np.concatenate([np.asarray(embed(run.clip.params["image"], images[i:i + 64]))
-                            for i in range(0, len(images), 64)])
-        return np.asarray(l2_normalize(z))
-    query = text_queries(run, task, eps, object_template)
-    if goal_mode == "text":
-        return np.asarray(l2_normalize(query))
-    temperature = experiment.store_settings(run.config, run.clip).temperature
-    bank = support_bank(run, cache_dir)
-    return np.asarray(sb.retrieve_goal(bank, query, temperature, nearest=goal_mode == "nearest"))
-
-
 class Prepared(NamedTuple):
     """Everything a task needs on a run, checked and built before compiling: the dataset file and
     its episodes, scenes, device dataset, per-episode categories (None for ImageNav), settings."""
@@ -476,10 +403,10 @@ def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal
         hint = (f"; scenes {missing} are missing from {folder} and were regenerated with generate_house(seed), "
                 "which may not be the houses the episodes were made in") if missing else ""
         raise ValueError(f"{path}: {err}{hint}") from None
-    goal = goal_embeddings(run, task, goal_mode, eps, scenes, ev, cache_dir, object_template)
+    goal = goals.goal_embeddings(run, task, goal_mode, eps, scenes, ev, cache_dir, object_template)
     goal_rgb = None
     if "goal_rgb" in run.agent_cfg.inputs:
-        rgb = goal_images(scenes, ev, int(run.config.env.image_size))
+        rgb = goals.goal_images(scenes, ev, int(run.config.env.image_size))
         goal_rgb = np.asarray(render.to_uint8(rgb))
     max_steps = run.config.env.max_steps if max_steps is None else max_steps
     settings = EvalSettings(max_steps=int(max_steps),

@@ -17,12 +17,12 @@ from envs.cli import cli
 def export_policy(run_dir: str, out_dir: str, step="latest", cache_dir: str = ".cache") -> str:
     """Write `out_dir` (module docstring) from checkpoint `step` of `run_dir`; refuses an existing
     non-empty out_dir. cache_dir: where the run's goal-view store is, if the run saved no bank."""
-    from psljax import checkpoint, evaluate, policy
+    from psljax import checkpoint, goals, policy
     from psljax import support_bank as sb
     if os.path.isdir(out_dir) and os.listdir(out_dir):
         raise ValueError(f"{out_dir}: exists and is not empty; export writes a new folder")
     run = policy.load_policy(run_dir, step)
-    bank = evaluate.support_bank(run, cache_dir)
+    bank = goals.support_bank(run, cache_dir)
     os.makedirs(out_dir, exist_ok=True)
     checkpoint.save(checkpoint.manager(out_dir, keep=1), run.step, {"learner": {"params": run.params[0]}},
                     run.config.to_json())

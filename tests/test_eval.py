@@ -22,7 +22,7 @@ from envs import episodes, geodesic, physics, render
 from envs.config import TaskConfig
 from envs.physics import MOVE_FORWARD, STOP
 from envs.scene import generate_house, house_seeds
-from psljax import checkpoint, experiment, networks, sweep
+from psljax import checkpoint, experiment, goals, networks, sweep
 from psljax import evaluate as ev
 from psljax import policy as policy_lib
 from psljax import support_bank as sb
@@ -243,7 +243,7 @@ def test_goal_modes_give_their_embeddings(agent, data_dir, objectnav):
     """text: the unit CLIP text query; sei: Eq. 3 over the bank (a NumPy softmax here); nearest:
     the bank member of highest cosine."""
     eps = objectnav.episodes
-    query = ev.text_queries(agent, "objectnav", eps)
+    query = goals.text_queries(agent, "objectnav", eps)
     bank = sb.load_support_bank(os.path.join(agent.run_dir, sb.SUPPORT_BANK_FILE)).members.astype(np.float64)
     temperature = experiment.store_settings(agent.config, agent.clip).temperature
     qn = query / np.linalg.norm(query, axis=-1, keepdims=True)
@@ -254,7 +254,7 @@ def test_goal_modes_give_their_embeddings(agent, data_dir, objectnav):
     want = {"text": qn, "sei": sei / np.linalg.norm(sei, axis=-1, keepdims=True),
             "nearest": bn[np.argmax(logits, -1)]}
     for mode, z in want.items():
-        got = ev.goal_embeddings(agent, "objectnav", mode, eps, objectnav.scenes, objectnav.dataset.source.episodes)
+        got = goals.goal_embeddings(agent, "objectnav", mode, eps, objectnav.scenes, objectnav.dataset.source.episodes)
         np.testing.assert_allclose(got, z, atol=2e-4, err_msg=mode)
 
 

@@ -1,0 +1,86 @@
+"""Goal embeddings of evaluation episodes (paper Sec. 4.3 and 5): image goals rendered at each
+episode's goal camera and embedded with the run's frozen CLIP image tower; text goals (ObjectNav
+category prompts, InstanceNav descriptions) embedded with its text tower and turned into a goal by
+the goal mode, 'sei' semantic expansion over the run's support bank (Eq. 3), 'text' the raw text
+embedding, 'nearest' the nearest bank member. All L2-normalised, like training's goal views.
+"""
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from envs import episodes as episodes_lib
+from envs import render
+from envs.scene import Scene, stack_scenes
+from psljax.goal_store import l2_normalize
+from psljax.policy import RunPolicy
+from psljax.tasks import TASKS
+
+
+def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, batch: int = 16) -> np.ndarray:
+    """Goal images (E, size, size, 3) float32 in [0, 1] of every episode's goal camera, rendered in
+    batches of one HFOV (the renderer compiles once per HFOV)."""
+    packed = stack_scenes(scenes)
+    hfov = np.asarray(ev.camera_hfov_deg)
+    e = len(hfov)
+    out = np.zeros((e, size, size, 3), np.float32)
+    for h in np.unique(hfov):
+        rows = np.flatnonzero(hfov == h)
+        for i in range(0, len(rows), batch):
+            r = rows[i:i + batch]
+            pad = np.concatenate([r, np.full(batch - len(r), r[-1])])  # one shape per HFOV
+            rgb, _ = render.render_batch(packed, ev.house[pad], ev.camera_position[pad], ev.camera_yaw[pad],
+                                         ev.camera_pitch[pad], height=size, width=size, hfov_deg=float(h))
+            out[r] = np.asarray(rgb)[:len(r)]
+    return out
+
+
+
+def support_bank(run: RunPolicy, cache_dir: str = ".cache"):
+    """The run's support bank: support_bank.npz in the run folder when training saved one, else the
+    bank of the run's goal-view store (the goal views training showed, `support_bank_from_store`,
+    lambda 0.8)."""
+    import os
+
+    from psljax import experiment
+    from psljax import support_bank as sb
+    path = os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)
+    if os.path.exists(path):
+        return sb.load_support_bank(path, clip_id=run.clip.model_id)
+    store = experiment.world(run.config, cache_dir, run.clip)[-1]
+    views = int(np.prod(store.embeddings.shape[:-1]))
+    return sb.support_bank_from_store(store, capacity=min(sb.DEFAULT_CAPACITY, views))
+
+
+def text_queries(run: RunPolicy, task: str, eps: list[dict], object_template: str | None = None) -> np.ndarray:
+    """(E, D) CLIP text queries z_T: ObjectNav prompts of the category (`object_template`, default
+    the bare name), InstanceNav (intrinsic bindings + extrinsic) / 2 (`psljax.text_queries`)."""
+    from psljax import text_queries as tq
+    encode = tq.clip_text_encoder(run.clip)
+    if TASKS[task][0] == "objectnav":
+        cats = sorted({ep["object_category"] for ep in eps})
+        table = dict(zip(cats, tq.object_text_query(encode, cats, object_template or tq.DEFAULT_OBJECT_TEMPLATE)))
+        return np.stack([table[ep["object_category"]] for ep in eps])
+    return np.stack([tq.instance_text_query(encode, ep["attribute_data"]["intrinsic_attributes"],
+                                            ep["attribute_data"]["extrinsic_attributes"]) for ep in eps])
+
+
+def goal_embeddings(run: RunPolicy, task: str, goal_mode: str, eps: list[dict], scenes: list[Scene],
+                    ev: episodes_lib.EvalEpisodes, cache_dir: str = ".cache",
+                    object_template: str | None = None) -> np.ndarray:
+    """(E, D) L2-normalised goal embeddings of the episodes (module docstring)."""
+    from psljax import experiment
+    from psljax import support_bank as sb
+    from psljax.clip import encode_image
+    if TASKS[task][1] == "image":
+        images = goal_images(scenes, ev, int(run.config.store.image_size))
+        embed = jax.jit(lambda p, x: encode_image(run.clip, p, x))
+        z = np.concatenate([np.asarray(embed(run.clip.params["image"], images[i:i + 64]))
+                            for i in range(0, len(images), 64)])
+        return np.asarray(l2_normalize(z))
+    query = text_queries(run, task, eps, object_template)
+    if goal_mode == "text":
+        return np.asarray(l2_normalize(query))
+    temperature = experiment.store_settings(run.config, run.clip).temperature
+    bank = support_bank(run, cache_dir)
+    return np.asarray(sb.retrieve_goal(bank, query, temperature, nearest=goal_mode == "nearest"))
