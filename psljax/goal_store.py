@@ -445,20 +445,25 @@ def pilot_shares(view_emb, class_emb) -> np.ndarray:
     return np.bincount(cls, minlength=np.shape(class_emb)[0]) / max(len(cls), 1)
 
 
-def pilot_report(stores: Sequence[tuple[str, GoalViewStore]], clip) -> str:
-    """Fig. II table: per class, the share of each store's goal views (e.g. with and without GVS)."""
+def pilot_shares_of_stores(stores: Sequence[GoalViewStore], clip) -> tuple[tuple[str, ...], list[np.ndarray]]:
+    """Fig. II: (classes: the stores' categories plus "wall", "room"; per store the share (K,) of
+    its goal views given to each class by zero-shot classification with `clip`'s text tower)."""
     from psljax.text_queries import clip_text_encoder, object_text_query
 
-    classes = tuple(stores[0][1].settings.categories) + PILOT_EXTRA_CLASSES
-    class_emb = object_text_query(clip_text_encoder(clip), classes, stores[0][1].settings.template)
-    cols = []
-    for name, store in stores:
+    for store in stores:
         if store.settings.clip_id != clip.model_id:
-            raise ValueError(f"store {name} was made with CLIP model {store.settings.clip_id!r}, "
+            raise ValueError(f"a store was made with CLIP model {store.settings.clip_id!r}, "
                              f"but {clip.model_id!r} is loaded")
-        cols.append(pilot_shares(store.embeddings, class_emb))
+    classes = tuple(stores[0].settings.categories) + PILOT_EXTRA_CLASSES
+    class_emb = object_text_query(clip_text_encoder(clip), classes, stores[0].settings.template)
+    return classes, [pilot_shares(store.embeddings, class_emb) for store in stores]
+
+
+def pilot_report(stores: Sequence[GoalViewStore], clip) -> str:
+    """Fig. II table: per class, the share of each store's goal views (e.g. with and without GVS)."""
+    classes, cols = pilot_shares_of_stores(stores, clip)
     label = lambda st: ("GVS" if st.settings.gvs else "no GVS") + f" ({st.embeddings[..., 0].size} views)"  # noqa: E731
-    lines = [f"{'class':<12}" + "".join(f"{label(st):>22}" for _, st in stores)]
+    lines = [f"{'class':<12}" + "".join(f"{label(st):>22}" for st in stores)]
     for k, c in enumerate(classes):
         lines.append(f"{c:<12}" + "".join(f"{100 * col[k]:>21.1f}%" for col in cols))
     return "\n".join(lines)
@@ -510,7 +515,7 @@ def _main(argv=None) -> None:
 
     clip = _load_clip_arg(args)
     if args.command == "report":
-        print(pilot_report([(path, load_goal_store(path, clip_id=clip.model_id)) for path in args.stores], clip))
+        print(pilot_report([load_goal_store(path, clip_id=clip.model_id) for path in args.stores], clip))
         return
     split, *numbers = args.houses.split(":")
     if len(numbers) not in (1, 2) or not all(x.isdigit() for x in numbers):

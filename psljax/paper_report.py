@@ -1,0 +1,148 @@
+"""docs/RESULTS.md regenerated from runs and stores: the paper's experiments in our world (issue 12).
+
+Runs are folders `<runs>/<row>-s<seed>` (row: a Table 4 row of `configs/ablations.py`, 'psl' for
+the full method; seed: the training seed), each evaluated with eval.py on the same episodes, so
+that `psljax.results` can stack its seeds. A row without runs is printed as "not run", never
+dropped. Fig. II comes from two goal-view stores of the same houses and goals, one built with GVS
+and one without (`python -m psljax.goal_store build ... [--no-gvs]`).
+
+  python -m psljax.paper_report --runs runs/paper --gvs-store gvs.npz --no-gvs-store zson.npz \
+      --out docs/RESULTS.md
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import sys
+
+import numpy as np
+
+from envs.cli import cli
+from psljax import results
+
+# The paper's figures (SR / SPL, %), HM3D: Table 4 (InstanceNav image, InstanceNav text, ObjectNav)
+# and Table 5 (InstanceNav text goals).
+TABLE4_TASKS = (("instancenav-image-image", "ZSIN-image"), ("instancenav-text-sei", "ZSIN-text"),
+                ("objectnav-sei", "ZSON"))
+TABLE4_PAPER = {
+    "zson": ("-", "-", "-", (12.7, 6.5), (10.6, 6.5), (25.5, 12.6)),
+    "spm": ("x", "-", "-", (19.5, 7.9), (13.0, 5.6), (33.7, 15.8)),
+    "gvs": ("-", "x", "-", (14.8, 7.7), (11.8, 6.1), (30.4, 14.7)),
+    "spm_gvs": ("x", "x", "-", (16.5, 6.5), (12.3, 5.7), (35.0, 18.1)),
+    "gvs_prr": ("-", "x", "x", None, None, None),     # quoted in the paper's text: 10.8 ZSIN-image SR
+    "psl": ("x", "x", "x", (22.0, 10.7), (16.5, 7.5), (42.4, 19.2)),
+}
+TABLE5_PAPER = {"sei": (16.5, 7.5), "text": (6.6, 2.7), "nearest": None}
+TABLE5_LABEL = {"sei": "SEI (Eq. 3 over the support bank)", "text": "raw text embedding (no SEI)",
+                "nearest": "nearest bank member"}
+
+
+def row_runs(root: str, row: str) -> list[str]:
+    """The run folders of one row (its training seeds), sorted."""
+    return sorted(p for p in glob.glob(os.path.join(root, f"{row}-s*")) if os.path.isdir(p))
+
+
+def cell(runs: list[str], task_mode: str, metric: str) -> tuple[str, tuple | None]:
+    """('mean (low-high)' over the runs' seeds and episodes, (mean, low, high)); 'not run' when no
+    run has that evaluation."""
+    have = [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
+    if not have:
+        return "not run", None
+    mean, lo, hi = results.bootstrap_ci(results.read_episodes(have, task_mode)[metric])
+    return f"{mean:.1f} ({lo:.1f}-{hi:.1f}), {len(have)} seeds", (mean, lo, hi)
+
+
+def _paper(v) -> str:
+    return "-" if v is None else f"{v[0]:.1f} / {v[1]:.1f}"
+
+
+def table4(root: str) -> str:
+    head = ("| row | SPM | GVS | PRR | " + " | ".join(f"{lab} SR (ours) | {lab} SPL (ours) | {lab} paper SR / SPL"
+                                                     for _, lab in TABLE4_TASKS) + " |")
+    lines = [head, "|" + " --- |" * (4 + 3 * len(TABLE4_TASKS))]
+    for row, (spm, gvs, prr, *paper) in TABLE4_PAPER.items():
+        runs = row_runs(root, row)
+        cells = []
+        for (task, _), ref in zip(TABLE4_TASKS, paper):
+            cells += [cell(runs, task, "success")[0], cell(runs, task, "spl")[0], _paper(ref)]
+        lines.append(f"| {row} | {spm} | {gvs} | {prr} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def table5(root: str) -> str:
+    runs = row_runs(root, "psl")
+    lines = ["| goal (PSL agent, InstanceNav text goals) | SR % (ours) | SPL % (ours) | paper SR / SPL |",
+             "| --- | --- | --- | --- |"]
+    for mode, ref in TABLE5_PAPER.items():
+        task = f"instancenav-text-{mode}"
+        lines.append(f"| {TABLE5_LABEL[mode]} | {cell(runs, task, 'success')[0]} | {cell(runs, task, 'spl')[0]} | "
+                     f"{_paper(ref)} |")
+    return "\n".join(lines)
+
+
+def fig2(gvs_store: str, no_gvs_store: str, clip, png: str | None = None) -> str:
+    """Fig. II: the share (%) of each store's goal views that zero-shot classification gives to each
+    category and to 'wall' / 'room', as a Markdown table (and a bar chart at `png`)."""
+    from psljax import goal_store as gs
+    stores = [gs.load_goal_store(p, clip_id=clip.model_id) for p in (no_gvs_store, gvs_store)]
+    if not np.allclose(stores[0].goal_xy, stores[1].goal_xy, atol=1e-4):
+        raise ValueError(f"{gvs_store} and {no_gvs_store} hold other goals: build both from the same houses and goals")
+    if stores[0].settings.gvs or not stores[1].settings.gvs:
+        raise ValueError(f"--gvs-store {gvs_store} must be built with GVS and --no-gvs-store {no_gvs_store} without")
+    classes, shares = gs.pilot_shares_of_stores(stores, clip)
+    shares = [100 * s for s in shares]
+    views = [int(np.prod(s.embeddings.shape[:-1])) for s in stores]
+    lines = [f"| class | without GVS ({views[0]} views), % | with GVS ({views[1]} views), % |", "| --- | --- | --- |"]
+    lines += [f"| {c} | {a:.1f} | {b:.1f} |" for c, a, b in zip(classes, *shares)]
+    if png:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(7, 3.2))
+        x = np.arange(len(classes))
+        ax.bar(x - 0.2, shares[0], 0.4, label="without GVS (ZSON's 4 views)")
+        ax.bar(x + 0.2, shares[1], 0.4, label="with GVS (lowest entropy)")
+        ax.set_xticks(x, classes, rotation=30)
+        ax.set_ylabel("share of goal views, %")
+        ax.set_title(f"Zero-shot classification of goal views ({stores[1].goal_xy.shape[0]} houses)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(png, dpi=120)
+        plt.close(fig)
+    return "\n".join(lines)
+
+
+def report(runs: str, gvs_store: str | None, no_gvs_store: str | None, clip_name: str, figures: str) -> str:
+    parts = ["## Table 4: SPM, GVS and PRR (SR and SPL %, mean over training seeds, 95 % interval)",
+             table4(runs), "", "## Table 5: goal embeddings of text goals", table5(runs), ""]
+    if gvs_store and no_gvs_store:
+        from psljax import experiment  # noqa: F401  (registers the offline VLMs)
+        from psljax.clip import load_clip
+        os.makedirs(figures, exist_ok=True)
+        png = os.path.join(figures, "fig2.png")
+        parts += ["## Fig. II: what the goal views show", fig2(gvs_store, no_gvs_store, load_clip(clip_name, None), png),
+                  "", f"![Fig. II]({os.path.relpath(png, os.path.dirname(figures) or '.')})", ""]
+    return "\n".join(parts)
+
+
+@cli
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m psljax.paper_report", description=__doc__.split("\n")[0])
+    p.add_argument("--runs", default="runs/paper", help="folder of <row>-s<seed> run folders")
+    p.add_argument("--gvs-store", default=None, help="goal-view store built with GVS (Fig. II)")
+    p.add_argument("--no-gvs-store", default=None, help="the same houses' store built with --no-gvs (Fig. II)")
+    p.add_argument("--clip", default="psljax/world-small", help="VLM of the stores")
+    p.add_argument("--figures", default="docs/results", help="folder for the PNG figures")
+    p.add_argument("--out", default=None, help="Markdown file to write (default: print)")
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    text = report(args.runs, args.gvs_store, args.no_gvs_store, args.clip, args.figures)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text)
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main()
