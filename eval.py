@@ -6,11 +6,9 @@
 
 Episodes: --episodes FILE (`python -m envs.episodes`), else data/datasets/<kind>/val/val.json.gz,
 else a dataset generated once from val houses (--split train: the run's own) into RUN/eval/datasets/.
-Writes RUN/eval/<task>-<goal_mode>[-train].json (per-episode and aggregated metrics, overall and
-per category) and prints the paper's table; a sweep writes RUN/eval/sweep-*.{csv,png}, best-*.json.
+Writes RUN/eval/<task>-<goal_mode>[-train].json (per-episode and aggregated metrics, overall and per
+category) and prints the paper's table. A sweep writes RUN/eval/sweep-*.{csv,png}, best-*.json.
 """
-from __future__ import annotations
-
 import argparse
 import os
 import sys
@@ -31,6 +29,7 @@ def parse_args(argv):
     p.add_argument("--goal-mode", choices=GOAL_MODES, default=None, help="text goals: sei, text or nearest "
                    "(default: text for a zson run, else sei)")
     p.add_argument("--object-template", default=None, help="ObjectNav prompt with {object} (default: the bare name)")
+    p.add_argument("--support-bank", default=None, help="bank file for sei/nearest (python -m psljax.goals bank)")
     p.add_argument("--seeds", type=int, default=1, help="repeat with seeds 0..N-1; report mean and std")
     p.add_argument("--num-envs", type=int, default=None, help="episodes per batch (default: all at once)")
     p.add_argument("--max-steps", type=int, default=None, help="default: the run's env.max_steps")
@@ -39,14 +38,14 @@ def parse_args(argv):
     p.add_argument("--no-baselines", action="store_true", help="skip the random and forward-only rows")
     p.add_argument("--all-checkpoints", action="store_true", help="evaluate every checkpoint; mark the best")
     p.add_argument("--cache-dir", default=".cache", help="where train.py kept goal-view stores (support bank)")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--list-tasks", action="store_true")
+    for flag in ("--no-progress", "--list-tasks"):
+        p.add_argument(flag, action="store_true")
     args = p.parse_args(argv)
     if not args.list_tasks and (not args.run or not args.task):
         p.error("--run and --task are required (or --list-tasks)")
     ignored = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--videos", args.videos),
-                                        ("--no-baselines", args.no_baselines), ("--split train", args.split != "val"))
-               if given and args.all_checkpoints]
+               ("--no-baselines", args.no_baselines), ("--split train", args.split != "val"),
+               ("--support-bank", args.support_bank)) if given and args.all_checkpoints]
     if ignored:
         raise ValueError(f"--all-checkpoints runs on val without videos or baselines: drop {', '.join(ignored)}")
     return args
@@ -68,7 +67,7 @@ def main(argv=None):
               f"{out['best_file']}")
         return out
     report = evaluate.evaluate_run(args.run, args.task, checkpoint=args.checkpoint, videos=args.videos,
-                                   baselines=not args.no_baselines, split=args.split, **common)
+                                   baselines=not args.no_baselines, split=args.split, support_bank=args.support_bank, **common)
     print(f"{report['table']}\ncheckpoint {report['checkpoint']} ({report['env_steps']} env steps), "
           f"{report['num_episodes']} episodes of {report['episodes_file']}; wrote {report['path']}")
     print("".join(f"video {v}\n" for v in report.get("videos", [])), end="")

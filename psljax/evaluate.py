@@ -376,7 +376,7 @@ class Prepared(NamedTuple):
 
 def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal_mode: str | None = None,
             max_steps: int | None = None, cache_dir: str = ".cache", split: str = "val",
-            object_template: str | None = None) -> Prepared:
+            object_template: str | None = None, support_bank: str | None = None) -> Prepared:
     """Load, validate and build a task's evaluation on a run (errors name the file / episode /
     field; nothing of the rollout is compiled)."""
     import os
@@ -403,7 +403,7 @@ def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal
         hint = (f"; scenes {missing} are missing from {folder} and were regenerated with generate_house(seed), "
                 "which may not be the houses the episodes were made in") if missing else ""
         raise ValueError(f"{path}: {err}{hint}") from None
-    goal = goals.goal_embeddings(run, task, goal_mode, eps, scenes, ev, cache_dir, object_template)
+    goal = goals.goal_embeddings(run, task, goal_mode, eps, scenes, ev, cache_dir, object_template, support_bank)
     goal_rgb = None
     if "goal_rgb" in run.agent_cfg.inputs:
         rgb = goals.goal_images(scenes, ev, int(run.config.env.image_size))
@@ -482,10 +482,11 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
                  goal_mode: str | None = None, seeds: int = 1, num_envs: int | None = None,
                  deterministic: bool = False, max_steps: int | None = None, videos: int = 0,
                  baselines: bool = True, cache_dir: str = ".cache", progress: bool = True,
-                 split: str = "val", object_template: str | None = None) -> dict:
+                 split: str = "val", object_template: str | None = None, support_bank: str | None = None) -> dict:
     """`python eval.py`: evaluate a run's checkpoint on a task (and the random / forward-only
     reference rows on the same episodes); writes <run>/eval/<task>-<goal_mode>.json (summary and
-    per-episode metrics; <task>-<goal_mode>-train.json for split 'train', see `default_episodes`),
+    per-episode metrics; <task>-<goal_mode>-train.json for split 'train', see `default_episodes`;
+    <task>-<goal_mode>-bank-<file stem>.json with another `support_bank` file),
     .episodes.jsonl and `videos` mp4/gif files. Every argument is checked before any file is
     touched, and each report replaces the previous one whole (temp file and rename). Returns the
     report."""
@@ -495,6 +496,11 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     from envs.files import check_writable, write_text
     goal_mode = check_task(task, goal_mode, run_agent_kind(run_dir))
     check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps, videos=videos)
+    if support_bank and goal_mode not in ("sei", "nearest"):
+        raise ValueError(f"--support-bank: goal mode {goal_mode} of task {task} reads no support bank "
+                         "(sei and nearest do)")
+    if support_bank and not os.path.exists(support_bank):
+        raise FileNotFoundError(f"--support-bank {support_bank}: no such file")
     if check_split(split) != "val" and episodes_path:
         raise ValueError(f"--split {split} picks the generated episodes of the run's own houses: drop it or --episodes")
     step = resolve_checkpoint(run_dir, checkpoint, task, goal_mode)
@@ -502,8 +508,9 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     check_writable(out_dir)  # a read-only run folder is found before anything is loaded or compiled
     run = policy_lib.load_policy(run_dir, step)
     prep = prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
-                   cache_dir=cache_dir, split=split, object_template=object_template)
-    stem = os.path.join(out_dir, f"{task}-{goal_mode}" + ("" if split == "val" else f"-{split}"))
+                   cache_dir=cache_dir, split=split, object_template=object_template, support_bank=support_bank)
+    bank_tag = f"-bank-{os.path.basename(support_bank).removesuffix('.npz')}" if support_bank else ""
+    stem = os.path.join(out_dir, f"{task}-{goal_mode}{bank_tag}" + ("" if split == "val" else f"-{split}"))
     name = str(run.agent_cfg.kind)
     methods = {name: (run.policy, run.params)}
     if baselines:
@@ -513,6 +520,7 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     per_episode = [row for (m, seed), r in results.items()
                    for row in _episode_rows(m, seed, prep, np.arange(prep.dataset.num_episodes), r.metrics)]
     report = {"task": task, "goal_mode": goal_mode, "split": split, "run": run_dir, "checkpoint": step,
+              "support_bank": support_bank,
               "env_steps": run.env_steps, "episodes_file": prep.episodes_path,
               "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
               "deterministic": deterministic, "max_steps": prep.settings.max_steps,

@@ -10,6 +10,7 @@ import jax
 import numpy as np
 
 from envs import episodes as episodes_lib
+from envs.cli import cli
 from envs import render
 from envs.scene import Scene, stack_scenes
 from psljax.goal_store import l2_normalize
@@ -36,20 +37,45 @@ def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, b
 
 
 
-def support_bank(run: RunPolicy, cache_dir: str = ".cache"):
-    """The run's support bank: support_bank.npz in the run folder when training saved one, else the
-    bank of the run's goal-view store (the goal views training showed, `support_bank_from_store`,
-    lambda 0.8)."""
+def support_bank(run: RunPolicy, cache_dir: str = ".cache", path: str | None = None):
+    """The support bank text goals retrieve from: the bank file `path` when given (one of
+    `bank_variant`'s), else support_bank.npz in the run folder when training saved one, else the bank
+    of the run's goal-view store (the goal views training showed, `support_bank_from_store`, lambda
+    0.8)."""
     import os
 
     from psljax import experiment
     from psljax import support_bank as sb
-    path = os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)
-    if os.path.exists(path):
-        return sb.load_support_bank(path, clip_id=run.clip.model_id)
+    own = os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)
+    if path or os.path.exists(own):
+        return sb.load_support_bank(path or own, clip_id=run.clip.model_id)
     store = experiment.world(run.config, cache_dir, run.clip)[-1]
     views = int(np.prod(store.embeddings.shape[:-1]))
     return sb.support_bank_from_store(store, capacity=min(sb.DEFAULT_CAPACITY, views))
+
+
+def bank_variant(run: RunPolicy, *, size: int | None = None, seed: int = 0, threshold: float = 1.0,
+                 instances: str | None = None, cache_dir: str = ".cache"):
+    """The support banks of the paper's bank ablations, as a SupportBank:
+    - Supp. Fig. VI: `size` goal views drawn at random (seed) from the run's goal-view store, offered
+      through lambda = `threshold` (1.0: no filter; only exact repeats are dropped);
+    - Table 5's IIN support set: the goal images of the InstanceNav-image dataset `instances`
+      (rendered at their goal cameras, embedded like image goals), through lambda = `threshold`."""
+    from psljax import experiment
+    from psljax import support_bank as sb
+    if instances:
+        eps = episodes_lib.load_episodes(instances)
+        scenes = episodes_lib.dataset_scenes(instances, eps)
+        emb = goal_embeddings(run, "instancenav_image", "image", eps, scenes,
+                              episodes_lib.build_eval_episodes(eps, scenes), cache_dir)
+    else:
+        store = experiment.world(run.config, cache_dir, run.clip)[-1]
+        emb = np.asarray(store.embeddings, np.float32).reshape(-1, store.embeddings.shape[-1])
+    if size is not None:
+        if not 0 < size <= len(emb):
+            raise ValueError(f"--size {size}: the source holds {len(emb)} embeddings")
+        emb = emb[np.random.default_rng(seed).permutation(len(emb))[:size]]
+    return sb.build_support_bank(emb, threshold=threshold, capacity=len(emb), clip_id=run.clip.model_id)
 
 
 def text_queries(run: RunPolicy, task: str, eps: list[dict], object_template: str | None = None) -> np.ndarray:
@@ -67,7 +93,7 @@ def text_queries(run: RunPolicy, task: str, eps: list[dict], object_template: st
 
 def goal_embeddings(run: RunPolicy, task: str, goal_mode: str, eps: list[dict], scenes: list[Scene],
                     ev: episodes_lib.EvalEpisodes, cache_dir: str = ".cache",
-                    object_template: str | None = None) -> np.ndarray:
+                    object_template: str | None = None, bank_path: str | None = None) -> np.ndarray:
     """(E, D) L2-normalised goal embeddings of the episodes (module docstring)."""
     from psljax import experiment
     from psljax import support_bank as sb
@@ -82,5 +108,38 @@ def goal_embeddings(run: RunPolicy, task: str, goal_mode: str, eps: list[dict], 
     if goal_mode == "text":
         return np.asarray(l2_normalize(query))
     temperature = experiment.store_settings(run.config, run.clip).temperature
-    bank = support_bank(run, cache_dir)
+    bank = support_bank(run, cache_dir, bank_path)
     return np.asarray(sb.retrieve_goal(bank, query, temperature, nearest=goal_mode == "nearest"))
+
+
+@cli
+def main(argv=None):
+    """`python -m psljax.goals bank ...`: write a bank of `bank_variant` for `eval.py --support-bank`."""
+    import argparse
+    import sys
+
+    from psljax import support_bank as sb
+    from psljax.policy import load_policy
+    p = argparse.ArgumentParser(prog="python -m psljax.goals", description="support banks of the bank ablations")
+    sub = p.add_subparsers(dest="command", required=True)
+    b = sub.add_parser("bank", help="write a support bank file for eval.py --support-bank")
+    b.add_argument("--run", required=True, help="run folder (its CLIP, and its goal-view store for --size)")
+    b.add_argument("--size", type=int, default=None, help="goal views drawn at random from the run's store")
+    b.add_argument("--seed", type=int, default=0, help="seed of the random draw")
+    b.add_argument("--instances", default=None, help="InstanceNav-image dataset whose goal images form the bank")
+    b.add_argument("--threshold", type=float, default=1.0, help="lambda; 1.0 keeps all but exact repeats, "
+                   f"{sb.PAPER_THRESHOLD} is training's filter")
+    b.add_argument("--cache-dir", default=".cache")
+    b.add_argument("--out", required=True, help="bank .npz to write")
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    if (args.size is None) == (args.instances is None):
+        p.error("give one of --size (a random subset of the run's goal views) or --instances (an IIN bank)")
+    bank = bank_variant(load_policy(args.run), size=args.size, seed=args.seed, threshold=args.threshold,
+                        instances=args.instances, cache_dir=args.cache_dir)
+    sb.save_support_bank(bank, args.out)
+    print(f"{args.out}: {int(bank.count)} members (lambda {args.threshold})")
+    return args.out
+
+
+if __name__ == "__main__":
+    main()

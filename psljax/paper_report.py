@@ -70,14 +70,62 @@ def table4(root: str) -> str:
     return "\n".join(lines)
 
 
-def table5(root: str) -> str:
-    runs = row_runs(root, "psl")
-    lines = ["| goal (PSL agent, InstanceNav text goals) | SR % (ours) | SPL % (ours) | paper SR / SPL |",
-             "| --- | --- | --- | --- |"]
+def table5(runs: list[str]) -> str:
+    """Table 5 on `runs` (training seeds of one PSL recipe): InstanceNav and ObjectNav text goals by
+    goal mode."""
+    lines = ["| goal embedding of the text goal | InstanceNav text SR % | SPL % | paper SR / SPL | "
+             "ObjectNav SR % | SPL % |", "| --- | --- | --- | --- | --- | --- |"]
     for mode, ref in TABLE5_PAPER.items():
-        task = f"instancenav-text-{mode}"
-        lines.append(f"| {TABLE5_LABEL[mode]} | {cell(runs, task, 'success')[0]} | {cell(runs, task, 'spl')[0]} | "
-                     f"{_paper(ref)} |")
+        inst, obj = f"instancenav-text-{mode}", f"objectnav-{mode}"
+        lines.append(f"| {TABLE5_LABEL[mode]} | {cell(runs, inst, 'success')[0]} | {cell(runs, inst, 'spl')[0]} | "
+                     f"{_paper(ref)} | {cell(runs, obj, 'success')[0]} | {cell(runs, obj, 'spl')[0]} |")
+    return "\n".join(lines)
+
+
+def verdict(claim: str, better: tuple | None, worse: tuple | None) -> str:
+    """One line: the claim that `better` beats `worse` ((mean, low, high) each, or None when not
+    run) holds when the 95 % intervals do not overlap, is reversed when they do the other way."""
+    if better is None or worse is None:
+        return f"- {claim}: **not run**."
+    if better[1] > worse[2]:
+        word = "reproduced"
+    elif better[2] < worse[1]:
+        word = "reversed"
+    else:
+        word = "inconclusive (the intervals overlap)"
+    return (f"- {claim}: **{word}**: {better[0]:.1f} ({better[1]:.1f}-{better[2]:.1f}) against "
+            f"{worse[0]:.1f} ({worse[1]:.1f}-{worse[2]:.1f}).")
+
+
+def verdict_share(claim: str, counts: list[int], totals: list[int]) -> str:
+    """The claim that the share counts[0]/totals[0] (without GVS) exceeds counts[1]/totals[1] (with
+    GVS), judged by a 95 % Wilson interval of each share."""
+    without, with_gvs = [(100 * c / n, *(100 * x for x in _wilson(c, n))) for c, n in zip(counts, totals)]
+    return verdict(f"{claim} (share of views classified 'wall' or 'room', without GVS against with)",
+                   without, with_gvs)
+
+
+def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return centre - half, centre + half
+
+
+def claims(root: str, table5_runs: list[str]) -> str:
+    sr = lambda row, task: cell(row_runs(root, row), task, "success")[1]  # noqa: E731
+    lines = []
+    for task, label in TABLE4_TASKS:
+        lines.append(verdict(f"PSL beats ZSON on {label} (SR)", sr("psl", task), sr("zson", task)))
+    for row, name in (("spm", "SPM"), ("gvs", "GVS")):
+        lines.append(verdict(f"{name} alone adds to ZSON (ZSIN-image SR)", sr(row, TABLE4_TASKS[0][0]),
+                             sr("zson", TABLE4_TASKS[0][0])))
+    lines.append(verdict("PRR adds to SPM+GVS (ZSIN-image SR)", sr("psl", TABLE4_TASKS[0][0]),
+                         sr("spm_gvs", TABLE4_TASKS[0][0])))
+    for task, label in (("instancenav-text", "InstanceNav text"), ("objectnav", "ObjectNav")):
+        lines.append(verdict(f"SEI lifts {label} goals over the raw text embedding (SR)",
+                             cell(table5_runs, f"{task}-sei", "success")[1],
+                             cell(table5_runs, f"{task}-text", "success")[1]))
     return "\n".join(lines)
 
 
@@ -95,6 +143,9 @@ def fig2(gvs_store: str, no_gvs_store: str, clip, png: str | None = None) -> str
     views = [int(np.prod(s.embeddings.shape[:-1])) for s in stores]
     lines = [f"| class | without GVS ({views[0]} views), % | with GVS ({views[1]} views), % |", "| --- | --- | --- |"]
     lines += [f"| {c} | {a:.1f} | {b:.1f} |" for c, a, b in zip(classes, *shares)]
+    ambiguous = [int(round(sh[-2:].sum() * v / 100)) for sh, v in zip(shares, views)]
+    lines.append("")
+    lines.append(verdict_share("GVS moves goal views away from 'wall' and 'room'", ambiguous, views))
     if png:
         import matplotlib
         matplotlib.use("Agg")

@@ -232,6 +232,8 @@ EVAL_ARGS = [
     (["--all-checkpoints", "--videos", "2"], "drop --videos"),
     (["--all-checkpoints", "--split", "train"], "drop --split train"),
     (["--split", "train", "--episodes", "mine.json.gz"], "--split train picks the generated episodes"),
+    (["--support-bank", "bank.npz"], "--support-bank: goal mode image of task imagenav reads no support bank"),
+    (["--all-checkpoints", "--support-bank", "bank.npz"], "drop --support-bank"),
 ]
 
 

@@ -239,6 +239,16 @@ def test_train_split_generates_from_the_runs_own_houses(tmp_path):
     assert not set(parse_houses(config.env.houses)) & set(house_seeds("val", ev.DEFAULT_VAL_HOUSES))
 
 
+def numpy_sei(query, bank, temperature):
+    """Eq. 3 in NumPy: (unit query, softmax-weighted bank mean, unit) and the nearest member."""
+    qn = query / np.linalg.norm(query, axis=-1, keepdims=True)
+    bn = bank / np.linalg.norm(bank, axis=-1, keepdims=True)
+    logits = temperature * qn @ bn.T
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    sei = (w / w.sum(-1, keepdims=True)) @ bank
+    return qn, sei / np.linalg.norm(sei, axis=-1, keepdims=True), bn[np.argmax(logits, -1)]
+
+
 def test_goal_modes_give_their_embeddings(agent, data_dir, objectnav):
     """text: the unit CLIP text query; sei: Eq. 3 over the bank (a NumPy softmax here); nearest:
     the bank member of highest cosine."""
@@ -246,16 +256,33 @@ def test_goal_modes_give_their_embeddings(agent, data_dir, objectnav):
     query = goals.text_queries(agent, "objectnav", eps)
     bank = sb.load_support_bank(os.path.join(agent.run_dir, sb.SUPPORT_BANK_FILE)).members.astype(np.float64)
     temperature = experiment.store_settings(agent.config, agent.clip).temperature
-    qn = query / np.linalg.norm(query, axis=-1, keepdims=True)
-    bn = bank / np.linalg.norm(bank, axis=-1, keepdims=True)
-    logits = temperature * qn @ bn.T
-    w = np.exp(logits - logits.max(-1, keepdims=True))
-    sei = (w / w.sum(-1, keepdims=True)) @ bank
-    want = {"text": qn, "sei": sei / np.linalg.norm(sei, axis=-1, keepdims=True),
-            "nearest": bn[np.argmax(logits, -1)]}
+    want = dict(zip(("text", "sei", "nearest"), numpy_sei(query, bank, temperature)))
     for mode, z in want.items():
         got = goals.goal_embeddings(agent, "objectnav", mode, eps, objectnav.scenes, objectnav.dataset.source.episodes)
         np.testing.assert_allclose(got, z, atol=2e-4, err_msg=mode)
+
+
+def test_bank_variants_and_sei_over_a_bank_file(agent, run_dir, data_dir, objectnav, tmp_path):
+    """`goals bank --instances` (Table 5's IIN support set) holds the dataset's goal-image
+    embeddings (lambda 1: every distinct one); --size draws that many of them; SEI with
+    `bank_path` retrieves from that file (NumPy Eq. 3)."""
+    inst = str(data_dir / "instancenav" / "val.json.gz")
+    eps = episodes.load_episodes(inst)
+    scenes = episodes.dataset_scenes(inst, eps)
+    images = goals.goal_embeddings(agent, "instancenav_image", "image", eps, scenes,
+                                   episodes.build_eval_episodes(eps, scenes))
+    path = str(tmp_path / "iin.npz")
+    goals.main(["bank", "--run", run_dir, "--instances", inst, "--out", path])
+    members = sb.load_support_bank(path, clip_id=agent.clip.model_id).members.astype(np.float32)
+    cos = members @ images.T
+    assert np.all(cos.max(0) > 0.999) and np.all(cos.max(1) > 0.999)  # every image is a member, and no other
+    two = goals.bank_variant(agent, instances=inst, size=2, seed=3).members.astype(np.float32)
+    np.testing.assert_allclose(two, images[np.random.default_rng(3).permutation(len(images))[:2]], atol=2e-3)
+    query = goals.text_queries(agent, "objectnav", objectnav.episodes)
+    temperature = experiment.store_settings(agent.config, agent.clip).temperature
+    got = goals.goal_embeddings(agent, "objectnav", "sei", objectnav.episodes, objectnav.scenes,
+                                objectnav.dataset.source.episodes, bank_path=path)
+    np.testing.assert_allclose(got, numpy_sei(query, members.astype(np.float64), temperature)[1], atol=2e-4)
 
 
 def test_videos_and_sweep_files_are_valid(run_dir, data_dir):
