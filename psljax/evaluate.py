@@ -288,8 +288,8 @@ def markdown_table(task: str, goal_mode: str, rows: dict) -> str:
 # ----------------------------------------------------------------------------------------------
 # Runs: checkpoints, goals and datasets of a run made by train.py.
 
-DEFAULT_EPISODES = 200    # episodes of a dataset generated for a run without one
-DEFAULT_VAL_HOUSES = 10   # held-out val houses it is generated from
+DEFAULT_EPISODES = 500    # episodes of a dataset generated for a run without one (issue 12: >= 500)
+DEFAULT_VAL_HOUSES = 20   # held-out val houses it is generated from (issue 12: >= 20)
 
 
 def best_file(run_dir: str, task: str, goal_mode: str) -> str:
@@ -328,13 +328,14 @@ def check_split(split: str) -> str:
     return split
 
 
-def default_episodes(run_dir: str, task: str, config, split: str = "val") -> str:
+def default_episodes(run_dir: str, task: str, config, split: str = "val", *, num_episodes: int = DEFAULT_EPISODES,
+                     num_houses: int = DEFAULT_VAL_HOUSES) -> str:
     """The dataset a run is evaluated on when none is given. split 'val': data/datasets/<kind>/val/
     val.json.gz if it exists (relative to the working directory), else one generated once into
-    <run>/eval/datasets/<kind>/val.json.gz (DEFAULT_EPISODES episodes in DEFAULT_VAL_HOUSES
-    held-out val houses with the run's room count and geodesic range; scenes/ written beside).
-    split 'train': the same from the run's own training houses (config.env.houses, at most
-    DEFAULT_VAL_HOUSES of them), into <run>/eval/datasets/<kind>/train.json.gz."""
+    <run>/eval/datasets/<kind>/val.json.gz (num_episodes episodes in num_houses held-out val
+    houses with the run's room count and geodesic range; scenes/ written beside). split 'train':
+    the same from the run's own training houses (config.env.houses, at most num_houses of them),
+    into <run>/eval/datasets/<kind>/train.json.gz. An existing file is used as it is."""
     import os
 
     from envs.scene import house_seeds
@@ -347,11 +348,10 @@ def default_episodes(run_dir: str, task: str, config, split: str = "val") -> str
         return shipped
     path = os.path.join(run_dir, "eval", "datasets", kind, f"{split}.json.gz")
     if not os.path.exists(path):
-        seeds = (house_seeds("val", DEFAULT_VAL_HOUSES) if split == "val"
-                 else parse_houses(config.env.houses)[:DEFAULT_VAL_HOUSES])
+        seeds = (house_seeds("val", num_houses) if split == "val" else parse_houses(config.env.houses)[:num_houses])
         scenes = [experiment.make_house(config, s) for s in seeds]
         task_cfg = TaskConfig(min_geodesic=float(config.env.min_geodesic), max_geodesic=float(config.env.max_geodesic))
-        data = episodes_lib.generate_dataset(kind, scenes, DEFAULT_EPISODES, 0, task_cfg)
+        data = episodes_lib.generate_dataset(kind, scenes, num_episodes, 0, task_cfg)
         os.makedirs(os.path.join(os.path.dirname(path), "scenes"), exist_ok=True)
         for s in scenes:
             with open(os.path.join(os.path.dirname(path), "scenes", f"{s.seed}.json"), "w") as f:

@@ -23,7 +23,7 @@ from psljax import results
 
 # The paper's figures (SR / SPL, %), HM3D: Table 4 (InstanceNav image, InstanceNav text, ObjectNav)
 # and Table 5 (InstanceNav text goals).
-TABLE4_TASKS = (("instancenav-image-image", "ZSIN-image"), ("instancenav-text-sei", "ZSIN-text"),
+TABLE4_TASKS = (("instancenav_image-image", "ZSIN-image"), ("instancenav_text-sei", "ZSIN-text"),
                 ("objectnav-sei", "ZSON"))
 TABLE4_PAPER = {
     "zson": ("-", "-", "-", (12.7, 6.5), (10.6, 6.5), (25.5, 12.6)),
@@ -76,10 +76,44 @@ def table5(runs: list[str]) -> str:
     lines = ["| goal embedding of the text goal | InstanceNav text SR % | SPL % | paper SR / SPL | "
              "ObjectNav SR % | SPL % |", "| --- | --- | --- | --- | --- | --- |"]
     for mode, ref in TABLE5_PAPER.items():
-        inst, obj = f"instancenav-text-{mode}", f"objectnav-{mode}"
+        inst, obj = f"instancenav_text-{mode}", f"objectnav-{mode}"
         lines.append(f"| {TABLE5_LABEL[mode]} | {cell(runs, inst, 'success')[0]} | {cell(runs, inst, 'spl')[0]} | "
                      f"{_paper(ref)} | {cell(runs, obj, 'success')[0]} | {cell(runs, obj, 'spl')[0]} |")
     return "\n".join(lines)
+
+
+def banks(runs: list[str]) -> str:
+    """Table 5's support-set rows and Supp. Fig. VI: SEI over the run's own (lambda-filtered) bank
+    and over each bank file it was evaluated with (`eval.py --support-bank`, reports
+    <task>-sei-bank-<stem>.json)."""
+    stems = sorted({os.path.basename(p).split("-bank-", 1)[1].removesuffix(".json")
+                    for r in runs for p in glob.glob(os.path.join(r, "eval", "*-sei-bank-*.json"))})
+    lines = ["| support bank (SEI) | members | InstanceNav text SR % | SPL % | ObjectNav SR % | SPL % |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for stem in [None] + stems:
+        tag = "" if stem is None else f"-bank-{stem}"
+        size = _bank_size(runs, tag)
+        inst, obj = f"instancenav_text-sei{tag}", f"objectnav-sei{tag}"
+        label = "the run's own (lambda 0.8, training goal views)" if stem is None else stem
+        lines.append(f"| {label} | {size} | "
+                     f"{cell(runs, inst, 'success')[0]} | {cell(runs, inst, 'spl')[0]} | "
+                     f"{cell(runs, obj, 'success')[0]} | {cell(runs, obj, 'spl')[0]} |")
+    return "\n".join(lines)
+
+
+def _bank_size(runs: list[str], tag: str) -> str:
+    """Members of the bank an evaluation used (its report's support_bank file, else the run's own)."""
+    import json
+
+    from psljax.support_bank import SUPPORT_BANK_FILE
+    for r in runs:
+        for path in glob.glob(os.path.join(r, "eval", f"*-sei{tag}.json")):
+            with open(path) as f:
+                bank = json.load(f).get("support_bank") or os.path.join(r, SUPPORT_BANK_FILE)
+            if os.path.exists(bank):
+                with np.load(bank) as z:
+                    return str(z["members"].shape[0])
+    return "-"
 
 
 def verdict(claim: str, better: tuple | None, worse: tuple | None) -> str:
@@ -122,16 +156,17 @@ def claims(root: str, table5_runs: list[str]) -> str:
                              sr("zson", TABLE4_TASKS[0][0])))
     lines.append(verdict("PRR adds to SPM+GVS (ZSIN-image SR)", sr("psl", TABLE4_TASKS[0][0]),
                          sr("spm_gvs", TABLE4_TASKS[0][0])))
-    for task, label in (("instancenav-text", "InstanceNav text"), ("objectnav", "ObjectNav")):
+    for task, label in (("instancenav_text", "InstanceNav text"), ("objectnav", "ObjectNav")):
         lines.append(verdict(f"SEI lifts {label} goals over the raw text embedding (SR)",
                              cell(table5_runs, f"{task}-sei", "success")[1],
                              cell(table5_runs, f"{task}-text", "success")[1]))
     return "\n".join(lines)
 
 
-def fig2(gvs_store: str, no_gvs_store: str, clip, png: str | None = None) -> str:
+def fig2(gvs_store: str, no_gvs_store: str, clip, png: str | None = None) -> tuple[str, str]:
     """Fig. II: the share (%) of each store's goal views that zero-shot classification gives to each
-    category and to 'wall' / 'room', as a Markdown table (and a bar chart at `png`)."""
+    category and to 'wall' / 'room', as (Markdown table, the claim's verdict line); a bar chart at
+    `png`."""
     from psljax import goal_store as gs
     stores = [gs.load_goal_store(p, clip_id=clip.model_id) for p in (no_gvs_store, gvs_store)]
     if not np.allclose(stores[0].goal_xy, stores[1].goal_xy, atol=1e-4):
@@ -144,8 +179,7 @@ def fig2(gvs_store: str, no_gvs_store: str, clip, png: str | None = None) -> str
     lines = [f"| class | without GVS ({views[0]} views), % | with GVS ({views[1]} views), % |", "| --- | --- | --- |"]
     lines += [f"| {c} | {a:.1f} | {b:.1f} |" for c, a, b in zip(classes, *shares)]
     ambiguous = [int(round(sh[-2:].sum() * v / 100)) for sh, v in zip(shares, views)]
-    lines.append("")
-    lines.append(verdict_share("GVS moves goal views away from 'wall' and 'room'", ambiguous, views))
+    claim = verdict_share("GVS moves goal views away from 'wall' and 'room'", ambiguous, views)
     if png:
         import matplotlib
         matplotlib.use("Agg")
@@ -161,33 +195,61 @@ def fig2(gvs_store: str, no_gvs_store: str, clip, png: str | None = None) -> str
         fig.tight_layout()
         fig.savefig(png, dpi=120)
         plt.close(fig)
-    return "\n".join(lines)
+    return "\n".join(lines), claim
 
 
-def report(runs: str, gvs_store: str | None, no_gvs_store: str | None, clip_name: str, figures: str) -> str:
-    parts = ["## Table 4: SPM, GVS and PRR (SR and SPL %, mean over training seeds, 95 % interval)",
-             table4(runs), "", "## Table 5: goal embeddings of text goals", table5(runs), ""]
+HEADER = """# Results: the paper's experiments in our world (issue 12)
+
+Generated by `python -m psljax.paper_report` (the command is at the end) from run folders and
+goal-view stores; do not edit by hand: discussion goes in the notes file it appends. Each of our
+figures is the mean over training seeds and episodes with a 95 % interval (two-way bootstrap over
+seeds and episodes, `psljax.results`); "not run" marks a row whose runs do not exist yet. The
+paper's figures are HM3D with habitat; ours are psljax's procedural houses, so only the
+directions of the claims are comparable, not the values.
+"""
+
+
+def report(runs: str, table5_runs: list[str], gvs_store: str | None, no_gvs_store: str | None,
+           clip_name: str, figures: str, notes: str | None, command: str) -> str:
+    parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", table4(runs), "",
+             f"## Table 5: goal embeddings of text goals ({', '.join(table5_runs) or 'no runs'})",
+             table5(table5_runs), "", "## Support banks: Table 5's support sets and Supp. Fig. VI's bank sizes",
+             banks(table5_runs), ""]
+    fig_claim = None
     if gvs_store and no_gvs_store:
         from psljax import experiment  # noqa: F401  (registers the offline VLMs)
         from psljax.clip import load_clip
         os.makedirs(figures, exist_ok=True)
         png = os.path.join(figures, "fig2.png")
-        parts += ["## Fig. II: what the goal views show", fig2(gvs_store, no_gvs_store, load_clip(clip_name, None), png),
-                  "", f"![Fig. II]({os.path.relpath(png, os.path.dirname(figures) or '.')})", ""]
+        table, fig_claim = fig2(gvs_store, no_gvs_store, load_clip(clip_name, None), png)
+        parts += ["## Fig. II: what the goal views show", table, "",
+                  f"![Fig. II]({os.path.relpath(png, os.path.dirname(figures) or '.')})", ""]
+    parts += ["## The claims", claims(runs, table5_runs)]
+    parts += [fig_claim or "- GVS moves goal views away from 'wall' and 'room': **not run**.", ""]
+    if notes:
+        with open(notes) as f:
+            parts += [f.read().rstrip(), ""]
+    parts += ["Regenerate:", "", f"    {command}", ""]
     return "\n".join(parts)
 
 
 @cli
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m psljax.paper_report", description=__doc__.split("\n")[0])
-    p.add_argument("--runs", default="runs/paper", help="folder of <row>-s<seed> run folders")
+    p.add_argument("--runs", default="runs/paper", help="folder of <row>-s<seed> run folders (Table 4)")
+    p.add_argument("--table5-runs", nargs="*", default=None,
+                   help="run folders of Table 5 and the bank rows (default: Table 4's psl row)")
     p.add_argument("--gvs-store", default=None, help="goal-view store built with GVS (Fig. II)")
     p.add_argument("--no-gvs-store", default=None, help="the same houses' store built with --no-gvs (Fig. II)")
     p.add_argument("--clip", default="psljax/world-small", help="VLM of the stores")
     p.add_argument("--figures", default="docs/results", help="folder for the PNG figures")
+    p.add_argument("--notes", default=None, help="Markdown appended after the claims (the discussion)")
     p.add_argument("--out", default=None, help="Markdown file to write (default: print)")
-    args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    text = report(args.runs, args.gvs_store, args.no_gvs_store, args.clip, args.figures)
+    argv = sys.argv[1:] if argv is None else argv
+    args = p.parse_args(argv)
+    t5 = row_runs(args.runs, "psl") if args.table5_runs is None else args.table5_runs
+    text = report(args.runs, t5, args.gvs_store, args.no_gvs_store, args.clip, args.figures, args.notes,
+                  "python -m psljax.paper_report " + " ".join(argv))
     if args.out:
         with open(args.out, "w") as f:
             f.write(text)

@@ -230,13 +230,13 @@ def test_train_split_generates_from_the_runs_own_houses(tmp_path):
     """--split train: a dataset of the run's training houses (config.env.houses), val: held-out
     val houses; each written once under RUN/eval/datasets/<kind>/."""
     config = get_config()
-    for split, seeds in (("train", parse_houses(config.env.houses)[:ev.DEFAULT_VAL_HOUSES]),
-                         ("val", house_seeds("val", ev.DEFAULT_VAL_HOUSES))):
-        path = ev.default_episodes(str(tmp_path), "imagenav", config, split)
+    for split, seeds in (("train", parse_houses(config.env.houses)[:3]), ("val", house_seeds("val", 3))):
+        path = ev.default_episodes(str(tmp_path), "imagenav", config, split, num_episodes=12, num_houses=3)
         assert path == str(tmp_path / "eval" / "datasets" / "imagenav" / f"{split}.json.gz")
-        houses = {int(e["scene_id"]) for e in episodes.load_episodes(path)}
-        assert houses == set(seeds)  # every house of the split gets episodes
+        eps = episodes.load_episodes(path)
+        assert len(eps) == 12 and {int(e["scene_id"]) for e in eps} == set(seeds)  # every house gets episodes
     assert not set(parse_houses(config.env.houses)) & set(house_seeds("val", ev.DEFAULT_VAL_HOUSES))
+    assert ev.DEFAULT_EPISODES >= 500 and ev.DEFAULT_VAL_HOUSES >= 20  # issue 12's evaluation defaults
 
 
 def numpy_sei(query, bank, temperature):

@@ -5,6 +5,7 @@ import os
 import shutil
 
 from psljax import evaluate
+from psljax.policy import run_config
 
 SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained",
                        "imagenav-2room-aux")
@@ -13,6 +14,8 @@ SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 def test_shipped_navigator_beats_random_on_val(tmp_path):
     run = str(tmp_path / "ship")
     shutil.copytree(SHIPPED, run, ignore=shutil.ignore_patterns("eval"))  # the repo's folder stays as it is
+    # the card's 200 episodes in 10 houses (eval.py's default is now 500 in 20; it uses a file already there)
+    evaluate.default_episodes(run, "imagenav", run_config(run), num_episodes=200, num_houses=10)
     report = evaluate.evaluate_run(run, "imagenav", seeds=1, progress=False)
     sr = {m: report["methods"][m]["overall"]["success"]["mean"] for m in ("psl", "random", "forward")}
     assert report["num_episodes"] == 200 and report["split"] == "val"

@@ -71,13 +71,18 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     for seed in (0, 1):
         run = tmp_path / f"psl-s{seed}"
         write_report(run, [ep("psl", 0, i, float(i < 3), "bed") for i in range(4)])
-        (run / "eval" / "objectnav-sei.json").rename(run / "eval" / "instancenav-text-sei.json")
+        (run / "eval" / "objectnav-sei.json").rename(run / "eval" / "instancenav_text-sei.json")
     runs = paper_report.row_runs(str(tmp_path), "psl")
     assert [p.rsplit("/", 1)[1] for p in runs] == ["psl-s0", "psl-s1"]
-    text, (mean, lo, hi) = paper_report.cell(runs, "instancenav-text-sei", "success")
+    text, (mean, lo, hi) = paper_report.cell(runs, "instancenav_text-sei", "success")
     assert mean == pytest.approx(75.0) and lo <= mean <= hi and text.endswith("2 seeds")
     assert paper_report.cell(runs, "objectnav-sei", "success") == ("not run", None)
-    t5 = paper_report.table5(str(tmp_path))
+    t5 = paper_report.table5(runs)
     assert "| SEI (Eq. 3 over the support bank) | 75.0 (" in t5 and "| raw text embedding (no SEI) | not run |" in t5
     t4 = paper_report.table4(str(tmp_path))
     assert t4.count("not run") == 5 * 6 + 4  # five rows with no runs, and psl without its 2 other tasks
+    (tmp_path / "psl-s0" / "eval" / "instancenav_text-sei.json").rename(
+        tmp_path / "psl-s0" / "eval" / "objectnav-sei-bank-random1k.json")
+    rows = paper_report.banks(runs).splitlines()
+    assert rows[2].startswith("| the run's own") and rows[2].endswith("| not run | not run |")
+    assert rows[3].startswith("| random1k | - | not run | not run | 75.0 (")  # one seed: its bootstrap is over episodes
