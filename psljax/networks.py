@@ -36,18 +36,25 @@ KIND_INPUTS = {
 
 
 # ----------------------------------------------------------------------------- ResNet (GroupNorm)
-class BasicBlock(nn.Module):
-    """Two 3x3 convs with a residual connection (ResNet-18 block)."""
+class _ResBlock(nn.Module):
+    """The settings of a residual block, and its bias-free conv and GroupNorm."""
 
     filters: int
     strides: int = 1
     groups: int = 16
     dtype: Any = jnp.float32
 
+    def layers(self):
+        return (partial(nn.Conv, use_bias=False, dtype=self.dtype),
+                partial(nn.GroupNorm, num_groups=self.groups, dtype=self.dtype))
+
+
+class BasicBlock(_ResBlock):
+    """Two 3x3 convs with a residual connection (ResNet-18 block)."""
+
     @nn.compact
     def __call__(self, x):
-        conv = partial(nn.Conv, use_bias=False, dtype=self.dtype)
-        norm = partial(nn.GroupNorm, num_groups=self.groups, dtype=self.dtype)
+        conv, norm = self.layers()
         y = nn.relu(norm()(conv(self.filters, (3, 3), self.strides)(x)))
         y = norm(scale_init=nn.initializers.zeros)(conv(self.filters, (3, 3))(y))
         if x.shape[-1] != self.filters or self.strides != 1:
@@ -55,18 +62,12 @@ class BasicBlock(nn.Module):
         return nn.relu(x + y)
 
 
-class BottleneckBlock(nn.Module):
+class BottleneckBlock(_ResBlock):
     """1x1 -> 3x3 -> 1x1 (x4) convs with a residual connection (ResNet-50 block)."""
-
-    filters: int
-    strides: int = 1
-    groups: int = 16
-    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        conv = partial(nn.Conv, use_bias=False, dtype=self.dtype)
-        norm = partial(nn.GroupNorm, num_groups=self.groups, dtype=self.dtype)
+        conv, norm = self.layers()
         y = nn.relu(norm()(conv(self.filters, (1, 1))(x)))
         y = nn.relu(norm()(conv(self.filters, (3, 3), self.strides)(y)))
         y = norm(scale_init=nn.initializers.zeros)(conv(4 * self.filters, (1, 1))(y))

@@ -20,8 +20,8 @@ ACTIVATIONS = {
 }
 
 
-class ResidualAttentionBlock(nn.Module):
-    """Pre-norm block: x + ls_1 * attn(ln_1(x)); x + ls_2 * mlp(ln_2(x)). x: (B, L, width)."""
+class _AttentionFields(nn.Module):
+    """The settings a resblock and a stack of them share."""
 
     width: int
     heads: int
@@ -31,6 +31,10 @@ class ResidualAttentionBlock(nn.Module):
     layer_scale: bool = False
     causal: bool = False
     dtype: jnp.dtype = jnp.float32
+
+
+class ResidualAttentionBlock(_AttentionFields):
+    """Pre-norm block: x + ls_1 * attn(ln_1(x)); x + ls_2 * mlp(ln_2(x)). x: (B, L, width)."""
 
     @nn.compact
     def __call__(self, x):
@@ -52,25 +56,16 @@ class ResidualAttentionBlock(nn.Module):
         return x + h
 
 
-class Transformer(nn.Module):
+class Transformer(_AttentionFields):
     """`layers` ResidualAttentionBlocks, named resblocks_0 ... x: (B, L, width) -> same."""
 
-    width: int
-    layers: int
-    heads: int
-    mlp_width: int
-    act: str = "gelu"
-    ln_eps: float = 1e-5
-    layer_scale: bool = False
-    causal: bool = False
-    dtype: jnp.dtype = jnp.float32
+    layers: int = 1
 
     @nn.compact
     def __call__(self, x):
+        fields = {f: getattr(self, f) for f in _AttentionFields.__annotations__ if f not in ("parent", "name")}
         for i in range(self.layers):
-            x = ResidualAttentionBlock(
-                self.width, self.heads, self.mlp_width, self.act, self.ln_eps, self.layer_scale,
-                self.causal, self.dtype, name=f"resblocks_{i}")(x)
+            x = ResidualAttentionBlock(**fields, name=f"resblocks_{i}")(x)
         return x
 
 
@@ -200,8 +195,8 @@ class VisionTransformer(nn.Module):
         x = x + pos.astype(x.dtype)
         if self.ln_pre:
             x = nn.LayerNorm(epsilon=self.ln_eps, dtype=self.dtype, name="ln_pre")(x)
-        x = Transformer(self.width, self.layers, self.heads, self.mlp_width, self.act, self.ln_eps,
-                        self.layer_scale, False, self.dtype, name="transformer")(x)
+        x = Transformer(self.width, self.heads, self.mlp_width, self.act, self.ln_eps, self.layer_scale, False,
+                        self.dtype, layers=self.layers, name="transformer")(x)
         ln_post = nn.LayerNorm(epsilon=self.ln_eps, dtype=self.dtype, name="ln_post")
         pool = (lambda t: t[:, 0]) if self.pool_type == "tok" else (lambda t: t[:, 1:].mean(axis=1))
         pooled = ln_post(pool(x)) if self.final_ln_after_pool else pool(ln_post(x))
@@ -241,8 +236,8 @@ class TextTransformer(nn.Module):
         x = nn.Embed(self.vocab_size, self.width, dtype=self.dtype, name="token_embedding")(tokens)
         pos = self.param("positional_embedding", nn.initializers.normal(0.01), (self.context_length, self.width))
         x = x + pos[:length].astype(x.dtype)
-        x = Transformer(self.width, self.layers, self.heads, self.mlp_width, self.act, self.ln_eps,
-                        self.layer_scale, self.causal, self.dtype, name="transformer")(x)
+        x = Transformer(self.width, self.heads, self.mlp_width, self.act, self.ln_eps, self.layer_scale,
+                        self.causal, self.dtype, layers=self.layers, name="transformer")(x)
         x = nn.LayerNorm(epsilon=self.ln_eps, dtype=self.dtype, name="ln_final")(x)
         if self.pool_type == "argmax":
             index = jnp.argmax(tokens, axis=-1)
