@@ -43,14 +43,20 @@ def row_runs(root: str, row: str) -> list[str]:
     return sorted(p for p in glob.glob(os.path.join(root, f"{row}-s*")) if os.path.isdir(p))
 
 
+def matrix(runs: list[str], task_mode: str, metric: str = "success") -> np.ndarray | None:
+    """(seed rows, episodes) of `metric` (percent) over the runs that have that evaluation; None if none."""
+    have = [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
+    return results.read_episodes(have, task_mode)[metric] if have else None
+
+
 def cell(runs: list[str], task_mode: str, metric: str) -> tuple[str, tuple | None]:
-    """('mean (low-high)' over the runs' seeds and episodes, (mean, low, high)); 'not run' when no
-    run has that evaluation."""
+    """('mean (low-high), N training seeds' over the runs' seeds and episodes, (mean, low, high));
+    'not run' when no run has that evaluation."""
     have = [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
     if not have:
         return "not run", None
-    mean, lo, hi = results.bootstrap_ci(results.read_episodes(have, task_mode)[metric])
-    return f"{mean:.1f} ({lo:.1f}-{hi:.1f}), {len(have)} seeds", (mean, lo, hi)
+    mean, lo, hi = results.bootstrap_ci(matrix(have, task_mode, metric))
+    return f"{mean:.1f} ({lo:.1f}-{hi:.1f}), {len(have)} training seed{'s' * (len(have) > 1)}", (mean, lo, hi)
 
 
 def _paper(v) -> str:
@@ -92,7 +98,7 @@ def banks(runs: list[str]) -> str:
              "| --- | --- | --- | --- | --- | --- |"]
     for stem in [None] + stems:
         tag = "" if stem is None else f"-bank-{stem}"
-        size = _bank_size(runs, tag)
+        size = _bank_size(runs, stem)
         inst, obj = f"instancenav_text-sei{tag}", f"objectnav-sei{tag}"
         label = "the run's own (lambda 0.8, training goal views)" if stem is None else stem
         lines.append(f"| {label} | {size} | "
@@ -101,65 +107,59 @@ def banks(runs: list[str]) -> str:
     return "\n".join(lines)
 
 
-def _bank_size(runs: list[str], tag: str) -> str:
-    """Members of the bank an evaluation used (its report's support_bank file, else the run's own)."""
-    import json
-
+def _bank_size(runs: list[str], stem: str | None) -> str:
+    """Members of a bank: the run's own support_bank.npz (stem None), else <run>/eval/banks/<stem>.npz
+    (where `python -m psljax.goals bank --out` should put it), '-' when neither is there."""
     from psljax.support_bank import SUPPORT_BANK_FILE
     for r in runs:
-        for path in glob.glob(os.path.join(r, "eval", f"*-sei{tag}.json")):
-            with open(path) as f:
-                bank = json.load(f).get("support_bank") or os.path.join(r, SUPPORT_BANK_FILE)
-            if os.path.exists(bank):
-                with np.load(bank) as z:
-                    return str(z["members"].shape[0])
+        path = os.path.join(r, SUPPORT_BANK_FILE) if stem is None else os.path.join(r, "eval", "banks", f"{stem}.npz")
+        if os.path.exists(path):
+            with np.load(path) as z:
+                return str(z["members"].shape[0])
     return "-"
 
 
-def verdict(claim: str, better: tuple | None, worse: tuple | None) -> str:
-    """One line: the claim that `better` beats `worse` ((mean, low, high) each, or None when not
-    run) holds when the 95 % intervals do not overlap, is reversed when they do the other way."""
+def verdict(claim: str, better: np.ndarray | None, worse: np.ndarray | None) -> str:
+    """One line on the claim that `better` beats `worse`, each a (seed rows, episodes) matrix of SR
+    (None when not run) evaluated on the same episodes: the two-way bootstrap interval of the
+    paired difference (rows and episodes resampled together) decides, 'reproduced' above 0,
+    'reversed' below, else 'inconclusive'. Matrices with other rows are compared unpaired (each
+    row's interval alone; the claim holds when they do not overlap)."""
     if better is None or worse is None:
         return f"- {claim}: **not run**."
-    if better[1] > worse[2]:
-        word = "reproduced"
-    elif better[2] < worse[1]:
-        word = "reversed"
+    a, b = results.bootstrap_ci(better), results.bootstrap_ci(worse)
+    if better.shape == worse.shape:
+        diff = results.bootstrap_ci(better - worse)
+        low, high, how = diff[1], diff[2], f"difference {diff[0]:+.1f} ({diff[1]:+.1f} to {diff[2]:+.1f})"
     else:
-        word = "inconclusive (the intervals overlap)"
-    return (f"- {claim}: **{word}**: {better[0]:.1f} ({better[1]:.1f}-{better[2]:.1f}) against "
-            f"{worse[0]:.1f} ({worse[1]:.1f}-{worse[2]:.1f}).")
+        low, high, how = a[1] - b[2], a[2] - b[1], "unpaired: other seed rows"
+    word = "reproduced" if low > 0 else "reversed" if high < 0 else "inconclusive"
+    return (f"- {claim}: **{word}**: {a[0]:.1f} ({a[1]:.1f}-{a[2]:.1f}) against {b[0]:.1f} ({b[1]:.1f}-{b[2]:.1f}), "
+            f"{how}.")
 
 
 def verdict_share(claim: str, counts: list[int], totals: list[int]) -> str:
     """The claim that the share counts[0]/totals[0] (without GVS) exceeds counts[1]/totals[1] (with
-    GVS), judged by a 95 % Wilson interval of each share."""
-    without, with_gvs = [(100 * c / n, *(100 * x for x in _wilson(c, n))) for c, n in zip(counts, totals)]
-    return verdict(f"{claim} (share of views classified 'wall' or 'room', without GVS against with)",
-                   without, with_gvs)
-
-
-def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
+    GVS): the normal interval of the difference of two independent proportions decides."""
+    p = [c / n for c, n in zip(counts, totals)]
+    half = 1.96 * np.sqrt(sum(q * (1 - q) / n for q, n in zip(p, totals)))
+    d = p[0] - p[1]
+    word = "reproduced" if d - half > 0 else "reversed" if d + half < 0 else "inconclusive"
+    return (f"- {claim}: **{word}**: {100 * p[0]:.1f} % of the views without GVS are classified 'wall' or "
+            f"'room', {100 * p[1]:.1f} % with GVS, difference {100 * d:+.1f} ({100 * (d - half):+.1f} to "
+            f"{100 * (d + half):+.1f}).")
 
 
 def claims(root: str, table5_runs: list[str]) -> str:
-    sr = lambda row, task: cell(row_runs(root, row), task, "success")[1]  # noqa: E731
-    lines = []
-    for task, label in TABLE4_TASKS:
-        lines.append(verdict(f"PSL beats ZSON on {label} (SR)", sr("psl", task), sr("zson", task)))
-    for row, name in (("spm", "SPM"), ("gvs", "GVS")):
-        lines.append(verdict(f"{name} alone adds to ZSON (ZSIN-image SR)", sr(row, TABLE4_TASKS[0][0]),
-                             sr("zson", TABLE4_TASKS[0][0])))
-    lines.append(verdict("PRR adds to SPM+GVS (ZSIN-image SR)", sr("psl", TABLE4_TASKS[0][0]),
-                         sr("spm_gvs", TABLE4_TASKS[0][0])))
-    for task, label in (("instancenav_text", "InstanceNav text"), ("objectnav", "ObjectNav")):
-        lines.append(verdict(f"SEI lifts {label} goals over the raw text embedding (SR)",
-                             cell(table5_runs, f"{task}-sei", "success")[1],
-                             cell(table5_runs, f"{task}-text", "success")[1]))
+    sr = lambda row, task: matrix(row_runs(root, row), task)  # noqa: E731
+    image = TABLE4_TASKS[0][0]
+    lines = [verdict(f"PSL beats ZSON on {label} (SR)", sr("psl", task), sr("zson", task)) for task, label in TABLE4_TASKS]
+    lines += [verdict(f"{name} alone adds to ZSON (ZSIN-image SR)", sr(row, image), sr("zson", image))
+              for row, name in (("spm", "SPM"), ("gvs", "GVS"))]
+    lines.append(verdict("PRR adds to SPM+GVS (ZSIN-image SR)", sr("psl", image), sr("spm_gvs", image)))
+    lines += [verdict(f"SEI lifts {label} goals over the raw text embedding (SR)",
+                      matrix(table5_runs, f"{task}-sei"), matrix(table5_runs, f"{task}-text"))
+              for task, label in (("instancenav_text", "InstanceNav text"), ("objectnav", "ObjectNav"))]
     return "\n".join(lines)
 
 

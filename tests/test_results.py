@@ -75,7 +75,7 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     runs = paper_report.row_runs(str(tmp_path), "psl")
     assert [p.rsplit("/", 1)[1] for p in runs] == ["psl-s0", "psl-s1"]
     text, (mean, lo, hi) = paper_report.cell(runs, "instancenav_text-sei", "success")
-    assert mean == pytest.approx(75.0) and lo <= mean <= hi and text.endswith("2 seeds")
+    assert mean == pytest.approx(75.0) and lo <= mean <= hi and text.endswith("2 training seeds")
     assert paper_report.cell(runs, "objectnav-sei", "success") == ("not run", None)
     t5 = paper_report.table5(runs)
     assert "| SEI (Eq. 3 over the support bank) | 75.0 (" in t5 and "| raw text embedding (no SEI) | not run |" in t5
@@ -86,3 +86,17 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     rows = paper_report.banks(runs).splitlines()
     assert rows[2].startswith("| the run's own") and rows[2].endswith("| not run | not run |")
     assert rows[3].startswith("| random1k | - | not run | not run | 75.0 (")  # one seed: its bootstrap is over episodes
+
+
+def test_paper_report_verdicts_follow_the_paired_interval():
+    from psljax import paper_report
+    rng = np.random.default_rng(1)
+    worse = (rng.random((3, 200)) < 0.2) * 100.0
+    better = np.maximum(worse, (rng.random((3, 200)) < 0.3) * 100.0)  # the same episodes, never worse
+    assert "**reproduced**" in paper_report.verdict("c", better, worse)
+    assert "**reversed**" in paper_report.verdict("c", worse, better)
+    assert "**inconclusive**" in paper_report.verdict("c", worse, worse.copy())
+    assert "**not run**" in paper_report.verdict("c", None, worse)
+    assert "unpaired" in paper_report.verdict("c", better[:2], worse)
+    assert "**reproduced**" in paper_report.verdict_share("s", [600, 300], [1000, 1000])
+    assert "**inconclusive**" in paper_report.verdict_share("s", [30, 29], [100, 100])
