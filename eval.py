@@ -30,6 +30,7 @@ def parse_args(argv):
                    "(default: text for a zson run, else sei)")
     p.add_argument("--object-template", default=None, help="ObjectNav prompt with {object} (default: the bare name)")
     p.add_argument("--support-bank", default=None, help="bank file for sei/nearest (python -m psljax.goals bank)")
+    p.add_argument("--tag", default="", help="suffix of the report's name, e.g. for another --episodes file")
     p.add_argument("--seeds", type=int, default=1, help="repeat with seeds 0..N-1; report mean and std")
     p.add_argument("--num-envs", type=int, default=None, help="episodes per batch (default: all at once)")
     p.add_argument("--max-steps", type=int, default=None, help="default: the run's env.max_steps")
@@ -43,9 +44,9 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if not args.list_tasks and (not args.run or not args.task):
         p.error("--run and --task are required (or --list-tasks)")
-    ignored = [flag for flag, given in (("--checkpoint", args.checkpoint is not None), ("--videos", args.videos),
-               ("--no-baselines", args.no_baselines), ("--split train", args.split != "val"),
-               ("--support-bank", args.support_bank)) if given and args.all_checkpoints]
+    single = {"--checkpoint": args.checkpoint is not None, "--videos": args.videos, "--no-baselines": args.no_baselines,
+              "--split train": args.split != "val", "--support-bank": args.support_bank, "--tag": args.tag}
+    ignored = [flag for flag, given in single.items() if given and args.all_checkpoints]
     if ignored:
         raise ValueError(f"--all-checkpoints runs on val without videos or baselines: drop {', '.join(ignored)}")
     return args
@@ -66,8 +67,8 @@ def main(argv=None):
         print(f"{out['table']}\nwrote {out['csv']}, {out['png']}; best checkpoint {out['best']['step']} -> "
               f"{out['best_file']}")
         return out
-    report = evaluate.evaluate_run(args.run, args.task, checkpoint=args.checkpoint, videos=args.videos,
-                                   baselines=not args.no_baselines, split=args.split, support_bank=args.support_bank, **common)
+    report = evaluate.evaluate_run(args.run, args.task, checkpoint=args.checkpoint, videos=args.videos, split=args.split,
+                                   baselines=not args.no_baselines, support_bank=args.support_bank, tag=args.tag, **common)
     print(f"{report['table']}\ncheckpoint {report['checkpoint']} ({report['env_steps']} env steps), "
           f"{report['num_episodes']} episodes of {report['episodes_file']}; wrote {report['path']}")
     print("".join(f"video {v}\n" for v in report.get("videos", [])), end="")

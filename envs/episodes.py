@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import functools
 import gzip
 import json
 import math
@@ -51,7 +52,7 @@ from envs.config import GOAL_VIEW_HFOV_DEG, GRID_CELL, AgentConfig, TaskConfig
 from envs.files import replacing
 from envs.geodesic import Grid
 from envs.goal_pools import goal_candidates, main_component
-from envs.scene import GOAL_CATEGORIES, Scene, SceneObject, generate_house, house_seeds, stack_scenes
+from envs.scene import GOAL_CATEGORIES, OBJECT_CATEGORIES, Scene, SceneObject, generate_house, house_seeds, stack_scenes
 
 TASKS = ("imagenav", "objectnav", "instancenav")
 DATASET_VERSION = 1
@@ -288,10 +289,11 @@ def _imagenav_house(house: _House, n: int, rng: np.random.Generator, task: TaskC
     return out, {}
 
 
-def _objectnav_house(house: _House, n: int, rng: np.random.Generator, task: TaskConfig, agent: AgentConfig):
+def _objectnav_house(house: _House, n: int, rng: np.random.Generator, task: TaskConfig, agent: AgentConfig,
+                     categories: tuple[str, ...] = GOAL_CATEGORIES):
     scene = house.scene
     by_cat, fields = {}, {}
-    for cat in GOAL_CATEGORIES:
+    for cat in categories:
         goals = []
         for obj in scene.objects:
             if obj.category == cat:
@@ -362,24 +364,37 @@ def _instancenav_house(house: _House, n: int, rng: np.random.Generator, task: Ta
 SHARED_GOALS = {"objectnav": ("goals_by_category", "object_category"),
                 "instancenav": ("goals_by_instance", "goal_object_id")}
 _GENERATORS = {"imagenav": _imagenav_house, "objectnav": _objectnav_house, "instancenav": _instancenav_house}
+# ObjectNav categories outside the GVS prompt list (Supp. Table IV's "unseen" ones); windows, which
+# every room has in its walls, are left out.
+UNSEEN_CATEGORIES = tuple(c for c in OBJECT_CATEGORIES if c not in GOAL_CATEGORIES and c != "window")
 
 
 def generate_dataset(task_name: str, scenes: list[Scene], num_episodes: int, seed: int = 0,
-                     task: TaskConfig = TaskConfig(), agent: AgentConfig = AgentConfig(), progress: bool = False) -> dict:
+                     task: TaskConfig = TaskConfig(), agent: AgentConfig = AgentConfig(), progress: bool = False,
+                     categories: tuple[str, ...] | None = None) -> dict:
     """Episodes of `task_name` spread evenly over `scenes` (house h gets num_episodes // S, the
     first num_episodes % S one more); starts have a geodesic in [task.min_geodesic,
     task.max_geodesic] to the goal. Deterministic in (seed, house seeds). A house that cannot
     supply its share (no reachable goal in range) gives fewer episodes; returns the dataset dict.
+    categories: ObjectNav's goal categories (default GOAL_CATEGORIES; any of OBJECT_CATEGORIES,
+    e.g. `UNSEEN_CATEGORIES` for the paper's Supp. Table IV).
     """
     if task_name not in TASKS:
         raise ValueError(f"task = {task_name!r}: expected one of {TASKS}")
     if not scenes:
         raise ValueError("generate_dataset: no scenes")
+    generator = _GENERATORS[task_name]
+    if categories is not None:
+        bad = [c for c in categories if c not in OBJECT_CATEGORIES]
+        if task_name != "objectnav" or bad or not categories:
+            raise ValueError(f"categories {list(categories)}: ObjectNav only, each one of {OBJECT_CATEGORIES}"
+                             + (f" ({bad} are not)" if bad else ""))
+        generator = functools.partial(_objectnav_house, categories=tuple(categories))
     episodes, shared = [], {}
     for h, scene in enumerate(tqdm.tqdm(scenes, desc=f"{task_name} houses", disable=not progress)):
         share = num_episodes // len(scenes) + (h < num_episodes % len(scenes))
         rng = np.random.default_rng([seed, scene.seed])
-        eps, goals = _GENERATORS[task_name](_house(scene, agent), share, rng, task, agent)
+        eps, goals = generator(_house(scene, agent), share, rng, task, agent)
         episodes += eps
         shared.update(goals)
     out = {"version": DATASET_VERSION, "task": task_name, "split": scenes[0].split, "frame": FRAME_NOTE,
@@ -445,8 +460,9 @@ def _check_episode(path: str, task: str, ep: Any, shared: dict) -> dict:
     dist = ep["info"].get("geodesic_distance") if isinstance(ep["info"], dict) else None
     if not isinstance(dist, (int, float)) or not math.isfinite(dist) or dist < 0:
         _fail(path, ep_id, f"info.geodesic_distance = {dist!r}: the goal is unreachable or the value is missing")
-    if task in ("objectnav", "instancenav") and ep["object_category"] not in GOAL_CATEGORIES:
-        _fail(path, ep_id, f"object_category {ep['object_category']!r} is not one of {GOAL_CATEGORIES}")
+    allowed = OBJECT_CATEGORIES if task == "objectnav" else GOAL_CATEGORIES
+    if task in ("objectnav", "instancenav") and ep["object_category"] not in allowed:
+        _fail(path, ep_id, f"object_category {ep['object_category']!r} is not one of {allowed}")
     if task in SHARED_GOALS:
         table, field = SHARED_GOALS[task]
         key = f"{ep['scene_id']}_{ep[field]}"
@@ -652,7 +668,12 @@ def main(argv=None) -> None:
     parser.add_argument("--max-geodesic", type=float, default=TaskConfig.max_geodesic)
     parser.add_argument("--out", default=None, help="default: data/datasets/{task}/{split}/{split}.json.gz")
     parser.add_argument("--no-scenes", action="store_true", help="do not write scenes/{seed}.json beside the dataset")
+    parser.add_argument("--num-rooms", type=int, default=0, help="rooms per house (0: drawn, 3 to 6)")
+    parser.add_argument("--categories", default=None, help="ObjectNav goal categories, comma-separated, or "
+                        "'unseen' (the object categories outside the GVS prompt list); default: GOAL_CATEGORIES")
     args = parser.parse_args(argv)
+    cats = None if args.categories is None else (
+        UNSEEN_CATEGORIES if args.categories == "unseen" else tuple(args.categories.split(",")))
     if args.num_episodes < 1 or args.num_houses < 1:
         raise ValueError(f"--num-episodes {args.num_episodes}, --num-houses {args.num_houses}: both must be >= 1")
     if not 0 <= args.min_geodesic < args.max_geodesic:
@@ -660,8 +681,9 @@ def main(argv=None) -> None:
                          f"0 <= min < max (m)")
     task = TaskConfig(min_geodesic=args.min_geodesic, max_geodesic=args.max_geodesic)
     out = args.out or os.path.join("data", "datasets", args.task, args.split, f"{args.split}.json.gz")
-    scenes = [generate_house(s) for s in house_seeds(args.split, args.num_houses)]
-    dataset = generate_dataset(args.task, scenes, args.num_episodes, args.seed, task, progress=True)
+    rooms = {"num_rooms": args.num_rooms} if args.num_rooms > 0 else {}
+    scenes = [generate_house(s, **rooms) for s in house_seeds(args.split, args.num_houses)]
+    dataset = generate_dataset(args.task, scenes, args.num_episodes, args.seed, task, progress=True, categories=cats)
     write_dataset(out, dataset)
     if not args.no_scenes:
         folder = os.path.join(os.path.dirname(os.path.abspath(out)), "scenes")

@@ -482,11 +482,13 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
                  goal_mode: str | None = None, seeds: int = 1, num_envs: int | None = None,
                  deterministic: bool = False, max_steps: int | None = None, videos: int = 0,
                  baselines: bool = True, cache_dir: str = ".cache", progress: bool = True,
-                 split: str = "val", object_template: str | None = None, support_bank: str | None = None) -> dict:
+                 split: str = "val", object_template: str | None = None, support_bank: str | None = None,
+                 tag: str = "") -> dict:
     """`python eval.py`: evaluate a run's checkpoint on a task (and the random / forward-only
     reference rows on the same episodes); writes <run>/eval/<task>-<goal_mode>.json (summary and
     per-episode metrics; <task>-<goal_mode>-train.json for split 'train', see `default_episodes`;
-    <task>-<goal_mode>-bank-<file stem>.json with another `support_bank` file),
+    <task>-<goal_mode>-bank-<file stem>.json with another `support_bank` file, and -<tag> last when
+    a tag is given, e.g. for another --episodes file),
     .episodes.jsonl and `videos` mp4/gif files. Every argument is checked before any file is
     touched, and each report replaces the previous one whole (temp file and rename). Returns the
     report."""
@@ -496,6 +498,9 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     from envs.files import check_writable, write_text
     goal_mode = check_task(task, goal_mode, run_agent_kind(run_dir))
     check_options(seeds=seeds, num_envs=num_envs, max_steps=max_steps, videos=videos)
+    from psljax import config_check
+    if tag and not config_check.NAME.ok(tag):
+        raise ValueError(f"--tag {tag!r}: must be {config_check.NAME.want}")
     if support_bank and goal_mode not in ("sei", "nearest"):
         raise ValueError(f"--support-bank: goal mode {goal_mode} of task {task} reads no support bank "
                          "(sei and nearest do)")
@@ -510,7 +515,8 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     prep = prepare(run, task, episodes_path=episodes_path, goal_mode=goal_mode, max_steps=max_steps,
                    cache_dir=cache_dir, split=split, object_template=object_template, support_bank=support_bank)
     bank_tag = f"-bank-{os.path.basename(support_bank).removesuffix('.npz')}" if support_bank else ""
-    stem = os.path.join(out_dir, f"{task}-{goal_mode}{bank_tag}" + ("" if split == "val" else f"-{split}"))
+    stem = os.path.join(out_dir, f"{task}-{goal_mode}{bank_tag}" + ("" if split == "val" else f"-{split}")
+                        + (f"-{tag}" if tag else ""))
     name = str(run.agent_cfg.kind)
     methods = {name: (run.policy, run.params)}
     if baselines:

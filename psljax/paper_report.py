@@ -119,6 +119,32 @@ def _bank_size(runs: list[str], stem: str | None) -> str:
     return "-"
 
 
+UNSEEN_PAPER = {"psl": (18.9, 6.4), "zson": (7.6, 3.6)}  # Supp. Table IV, MP3D, 15 unseen categories
+
+
+def unseen(runs: list[str]) -> str:
+    """Supp. Table IV in our world: ObjectNav (SEI) on the 6 GVS categories and on the categories
+    outside that list (`eval.py --episodes <python -m envs.episodes --categories unseen> --tag
+    unseen`), with the random policy on the same episodes, then the unseen rows per category."""
+    lines = ["| ObjectNav episodes | SR % | SPL % | random SR % | paper PSL SR / SPL (MP3D) |", "| --- | --- | --- | --- | --- |"]
+    for label, task, ref in (("the 6 GVS categories", "objectnav-sei", None),
+                             ("categories outside the GVS list", "objectnav-sei-unseen", UNSEEN_PAPER["psl"])):
+        have = [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task}.json"))]
+        rand = "-"
+        if have:
+            try:
+                mean, lo, hi = results.bootstrap_ci(results.read_episodes(have, task, "random")["success"])
+                rand = f"{mean:.1f} ({lo:.1f}-{hi:.1f})"
+            except ValueError:  # evaluated with --no-baselines
+                pass
+        lines.append(f"| {label} | {cell(runs, task, 'success')[0]} | {cell(runs, task, 'spl')[0]} | {rand} | "
+                     f"{_paper(ref)} |")
+    have = [r for r in runs if os.path.exists(os.path.join(r, "eval", "objectnav-sei-unseen.json"))]
+    if have:
+        lines += ["", "Per category (unseen):", "", results.table(results.read_episodes(have, "objectnav-sei-unseen"))]
+    return "\n".join(lines)
+
+
 def verdict(claim: str, better: np.ndarray | None, worse: np.ndarray | None) -> str:
     """One line on the claim that `better` beats `worse`, each a (seed rows, episodes) matrix of SR
     (None when not run) evaluated on the same episodes: the two-way bootstrap interval of the
@@ -157,6 +183,8 @@ def claims(root: str, table5_runs: list[str]) -> str:
     lines += [verdict(f"{name} alone adds to ZSON (ZSIN-image SR)", sr(row, image), sr("zson", image))
               for row, name in (("spm", "SPM"), ("gvs", "GVS"))]
     lines.append(verdict("PRR adds to SPM+GVS (ZSIN-image SR)", sr("psl", image), sr("spm_gvs", image)))
+    lines.append(verdict("PSL beats ZSON on ObjectNav categories outside the GVS list (SR)",
+                         sr("psl", "objectnav-sei-unseen"), sr("zson", "objectnav-text-unseen")))
     lines += [verdict(f"SEI lifts {label} goals over the raw text embedding (SR)",
                       matrix(table5_runs, f"{task}-sei"), matrix(table5_runs, f"{task}-text"))
               for task, label in (("instancenav_text", "InstanceNav text"), ("objectnav", "ObjectNav"))]
@@ -214,7 +242,7 @@ def report(runs: str, table5_runs: list[str], gvs_store: str | None, no_gvs_stor
     parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", table4(runs), "",
              f"## Table 5: goal embeddings of text goals ({', '.join(table5_runs) or 'no runs'})",
              table5(table5_runs), "", "## Support banks: Table 5's support sets and Supp. Fig. VI's bank sizes",
-             banks(table5_runs), ""]
+             banks(table5_runs), "", "## Unseen categories: Supp. Table IV", unseen(table5_runs), ""]
     fig_claim = None
     if gvs_store and no_gvs_store:
         from psljax import experiment  # noqa: F401  (registers the offline VLMs)

@@ -234,6 +234,8 @@ EVAL_ARGS = [
     (["--split", "train", "--episodes", "mine.json.gz"], "--split train picks the generated episodes"),
     (["--support-bank", "bank.npz"], "--support-bank: goal mode image of task imagenav reads no support bank"),
     (["--all-checkpoints", "--support-bank", "bank.npz"], "drop --support-bank"),
+    (["--tag", "a/b"], "--tag 'a/b'"),
+    (["--all-checkpoints", "--tag", "unseen"], "drop --tag"),
 ]
 
 

@@ -392,3 +392,27 @@ def test_dataset_scenes_prefer_the_stored_json(furnished, datasets, tmp_path):
     (tmp_path / "scenes" / "7.json").write_text(furnished.to_json())
     eps = episodes.load_episodes(str(path))
     assert episodes.dataset_scenes(str(path), eps) == [furnished]
+
+
+def test_objectnav_on_unseen_categories(tmp_path):
+    """--categories unseen: ObjectNav episodes on the object categories outside the GVS prompt list,
+    each goal an object of its category with view points; they load back; other tasks and unknown
+    categories are refused, naming them."""
+    from envs.scene import generate_house, house_seeds
+
+    assert not set(episodes.UNSEEN_CATEGORIES) & set(episodes.GOAL_CATEGORIES)
+    out = tmp_path / "objectnav" / "val.json.gz"
+    episodes.main(["--task", "objectnav", "--num-episodes", "12", "--num-houses", "2", "--num-rooms", "2",
+                   "--categories", "unseen", "--out", str(out)])
+    data = json.loads(gzip.open(out, "rt").read())
+    eps = episodes.load_episodes(str(out))
+    assert len(eps) == 12 and {ep["object_category"] for ep in eps} <= set(episodes.UNSEEN_CATEGORIES)
+    scenes = {s: generate_house(s, num_rooms=2) for s in house_seeds("val", 2)}
+    for ep in eps:
+        goals = data["goals_by_category"][f"{ep['scene_id']}_{ep['object_category']}"]
+        cats = {o.object_id: o.category for o in scenes[ep["scene_id"]].objects}
+        assert goals and all(cats[g["object_id"]] == ep["object_category"] and g["view_points"] for g in goals)
+    with pytest.raises(ValueError, match="'rug'"):
+        episodes.generate_dataset("objectnav", list(scenes.values()), 4, categories=("lamp", "rug"))
+    with pytest.raises(ValueError, match="ObjectNav only"):
+        episodes.generate_dataset("imagenav", list(scenes.values()), 4, categories=("lamp",))
