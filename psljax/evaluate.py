@@ -286,7 +286,7 @@ def markdown_table(task: str, goal_mode: str, rows: dict) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# Runs: checkpoints, goals and datasets of a run made by train.py.
+# Runs: checkpoints and datasets of a run made by train.py.
 
 DEFAULT_EPISODES = 500    # episodes of a dataset generated for a run without one (issue 12: >= 500)
 DEFAULT_VAL_HOUSES = 20   # held-out val houses it is generated from (issue 12: >= 20)

@@ -10,8 +10,8 @@ import jax
 import numpy as np
 
 from envs import episodes as episodes_lib
-from envs.cli import cli
 from envs import render
+from envs.cli import cli
 from envs.scene import Scene, stack_scenes
 from psljax.goal_store import l2_normalize
 from psljax.policy import RunPolicy
@@ -34,7 +34,6 @@ def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, b
                                          ev.camera_pitch[pad], height=size, width=size, hfov_deg=float(h))
             out[r] = np.asarray(rgb)[:len(r)]
     return out
-
 
 
 def support_bank(run: RunPolicy, cache_dir: str = ".cache", path: str | None = None):
@@ -124,7 +123,8 @@ def main(argv=None):
     sub = p.add_subparsers(dest="command", required=True)
     b = sub.add_parser("bank", help="write a support bank file for eval.py --support-bank")
     b.add_argument("--run", required=True, help="run folder (its CLIP, and its goal-view store for --size)")
-    b.add_argument("--size", type=int, default=None, help="goal views drawn at random from the run's store")
+    b.add_argument("--size", type=int, default=None, help="embeddings drawn at random (from the run's store, "
+                   "or from --instances)")
     b.add_argument("--seed", type=int, default=0, help="seed of the random draw")
     b.add_argument("--instances", default=None, help="InstanceNav-image dataset whose goal images form the bank")
     b.add_argument("--threshold", type=float, default=1.0, help="lambda; 1.0 keeps all but exact repeats, "
@@ -132,8 +132,8 @@ def main(argv=None):
     b.add_argument("--cache-dir", default=".cache")
     b.add_argument("--out", required=True, help="bank .npz to write")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    if (args.size is None) == (args.instances is None):
-        p.error("give one of --size (a random subset of the run's goal views) or --instances (an IIN bank)")
+    if args.size is None and args.instances is None:
+        p.error("give --size (a random subset of the run's goal views), --instances (an IIN bank), or both")
     bank = bank_variant(load_policy(args.run), size=args.size, seed=args.seed, threshold=args.threshold,
                         instances=args.instances, cache_dir=args.cache_dir)
     sb.save_support_bank(bank, args.out)
