@@ -681,8 +681,7 @@ def main(argv=None) -> None:
                          f"0 <= min < max (m)")
     task = TaskConfig(min_geodesic=args.min_geodesic, max_geodesic=args.max_geodesic)
     out = args.out or os.path.join("data", "datasets", args.task, args.split, f"{args.split}.json.gz")
-    rooms = {"num_rooms": args.num_rooms} if args.num_rooms > 0 else {}
-    scenes = [generate_house(s, **rooms) for s in house_seeds(args.split, args.num_houses)]
+    scenes = [generate_house(s, num_rooms=args.num_rooms or None) for s in house_seeds(args.split, args.num_houses)]
     dataset = generate_dataset(args.task, scenes, args.num_episodes, args.seed, task, progress=True, categories=cats)
     write_dataset(out, dataset)
     if not args.no_scenes:

@@ -43,16 +43,21 @@ def row_runs(root: str, row: str) -> list[str]:
     return sorted(p for p in glob.glob(os.path.join(root, f"{row}-s*")) if os.path.isdir(p))
 
 
+def evaluated(runs: list[str], task_mode: str) -> list[str]:
+    """The runs that have the eval report <run>/eval/<task_mode>.json."""
+    return [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
+
+
 def matrix(runs: list[str], task_mode: str, metric: str = "success") -> np.ndarray | None:
     """(seed rows, episodes) of `metric` (percent) over the runs that have that evaluation; None if none."""
-    have = [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
+    have = evaluated(runs, task_mode)
     return results.read_episodes(have, task_mode)[metric] if have else None
 
 
 def cell(runs: list[str], task_mode: str, metric: str) -> tuple[str, tuple | None]:
     """('mean (low-high), N training seeds' over the runs' seeds and episodes, (mean, low, high));
     'not run' when no run has that evaluation."""
-    have = [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
+    have = evaluated(runs, task_mode)
     if not have:
         return "not run", None
     mean, lo, hi = results.bootstrap_ci(matrix(have, task_mode, metric))
@@ -129,7 +134,7 @@ def unseen(runs: list[str]) -> str:
     lines = ["| ObjectNav episodes | SR % | SPL % | random SR % | paper PSL SR / SPL (MP3D) |", "| --- | --- | --- | --- | --- |"]
     for label, task, ref in (("the 6 GVS categories", "objectnav-sei", None),
                              ("categories outside the GVS list", "objectnav-sei-unseen", UNSEEN_PAPER["psl"])):
-        have = [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task}.json"))]
+        have = evaluated(runs, task)
         rand = "-"
         if have:
             try:
@@ -139,7 +144,7 @@ def unseen(runs: list[str]) -> str:
                 pass
         lines.append(f"| {label} | {cell(runs, task, 'success')[0]} | {cell(runs, task, 'spl')[0]} | {rand} | "
                      f"{_paper(ref)} |")
-    have = [r for r in runs if os.path.exists(os.path.join(r, "eval", "objectnav-sei-unseen.json"))]
+    have = evaluated(runs, "objectnav-sei-unseen")
     if have:
         lines += ["", "Per category (unseen):", "", results.table(results.read_episodes(have, "objectnav-sei-unseen"))]
     return "\n".join(lines)
@@ -164,10 +169,10 @@ def verdict(claim: str, better: np.ndarray | None, worse: np.ndarray | None) -> 
             f"{how}.")
 
 
-def verdict_share(claim: str, counts: list[int], totals: list[int]) -> str:
-    """The claim that the share counts[0]/totals[0] (without GVS) exceeds counts[1]/totals[1] (with
-    GVS): the normal interval of the difference of two independent proportions decides."""
-    p = [c / n for c, n in zip(counts, totals)]
+def verdict_share(claim: str, p: list[float], totals: list[int]) -> str:
+    """The claim that the share p[0] of totals[0] views (without GVS) exceeds the share p[1] of
+    totals[1] (with GVS): the normal interval of the difference of two independent proportions
+    decides."""
     half = 1.96 * np.sqrt(sum(q * (1 - q) / n for q, n in zip(p, totals)))
     d = p[0] - p[1]
     word = "reproduced" if d - half > 0 else "reversed" if d + half < 0 else "inconclusive"
@@ -201,12 +206,12 @@ def fig2(gvs_store: str, no_gvs_store: str, clip, png: str | None = None) -> tup
         raise ValueError(f"{gvs_store} and {no_gvs_store} hold other goals: build both from the same houses and goals")
     if stores[0].settings.gvs or not stores[1].settings.gvs:
         raise ValueError(f"--gvs-store {gvs_store} must be built with GVS and --no-gvs-store {no_gvs_store} without")
-    classes, shares = gs.pilot_shares_of_stores(stores, clip)
-    shares = [100 * s for s in shares]
+    classes, fractions = gs.pilot_shares_of_stores(stores, clip)
+    shares = [100 * f for f in fractions]
     views = [int(np.prod(s.embeddings.shape[:-1])) for s in stores]
     lines = [f"| class | without GVS ({views[0]} views), % | with GVS ({views[1]} views), % |", "| --- | --- | --- |"]
     lines += [f"| {c} | {a:.1f} | {b:.1f} |" for c, a, b in zip(classes, *shares)]
-    ambiguous = [int(round(sh[-2:].sum() * v / 100)) for sh, v in zip(shares, views)]
+    ambiguous = [float(f[-len(gs.PILOT_EXTRA_CLASSES):].sum()) for f in fractions]  # 'wall' + 'room'
     claim = verdict_share("GVS moves goal views away from 'wall' and 'room'", ambiguous, views)
     if png:
         import matplotlib

@@ -98,5 +98,5 @@ def test_paper_report_verdicts_follow_the_paired_interval():
     assert "**inconclusive**" in paper_report.verdict("c", worse, worse.copy())
     assert "**not run**" in paper_report.verdict("c", None, worse)
     assert "unpaired" in paper_report.verdict("c", better[:2], worse)
-    assert "**reproduced**" in paper_report.verdict_share("s", [600, 300], [1000, 1000])
-    assert "**inconclusive**" in paper_report.verdict_share("s", [30, 29], [100, 100])
+    assert "**reproduced**" in paper_report.verdict_share("s", [0.6, 0.3], [1000, 1000])
+    assert "**inconclusive**" in paper_report.verdict_share("s", [0.30, 0.29], [100, 100])
