@@ -76,6 +76,18 @@ class BottleneckBlock(_ResBlock):
         return nn.relu(x + y)
 
 
+class FiLM(nn.Module):
+    """Feature-wise affine conditioning (Perez et al. 2018): x * (1 + gamma(c)) + beta(c), with
+    gamma, beta linear in c and zero at initialisation (the unconditioned map).
+    x (N, h, w, C), c (N, D) -> (N, h, w, C)."""
+
+    @nn.compact
+    def __call__(self, x, c):
+        gamma, beta = jnp.split(nn.Dense(2 * x.shape[-1], kernel_init=nn.initializers.zeros,
+                                         name="affine")(c.astype(jnp.float32)), 2, axis=-1)
+        return (x * (1 + gamma[:, None, None, :]) + beta[:, None, None, :]).astype(x.dtype)
+
+
 class ResNet(nn.Module):
     """GroupNorm ResNet: (N, H, W, C) -> (N, h, w, C_out), the last stage's feature map.
 
@@ -91,7 +103,7 @@ class ResNet(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, cond=None):
         x = nn.Conv(self.width, (3, 3), 2, use_bias=False, dtype=self.dtype)(x.astype(self.dtype))
         x = nn.relu(nn.GroupNorm(num_groups=self.groups, dtype=self.dtype)(x))
         x = nn.max_pool(x, (3, 3), (2, 2), padding="SAME")
@@ -99,6 +111,8 @@ class ResNet(nn.Module):
             for j in range(n_blocks):
                 x = self.block(self.width * 2**i, strides=2 if i > 0 and j == 0 else 1,
                                groups=self.groups, dtype=self.dtype)(x)
+            if cond is not None:
+                x = FiLM(name=f"film{i}")(x, cond)
         return x
 
 
@@ -140,6 +154,8 @@ class ObservationEncoder(nn.Module):
       pool = "gap": global average pool, Linear -> `out_dim`, ReLU (position in the frame is lost).
 
     rgb (N, H, W, C) in [0, 1] -> (N, out_dim). Inputs are normalised per channel to mean 0.5.
+    cond (N, D), optional: FiLM-conditions the output of every ResNet stage on it (the goal
+    embedding z_G with agent.encoder_film).
     """
 
     arch: str = "resnet9"
@@ -151,11 +167,11 @@ class ObservationEncoder(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, rgb):
+    def __call__(self, rgb, cond=None):
         if rgb.shape[1:3] != (self.image_size, self.image_size):
             rgb = jax.image.resize(rgb, (rgb.shape[0], self.image_size, self.image_size, rgb.shape[-1]),
                                    "bilinear")
-        x = RESNETS[self.arch](width=self.width, groups=self.groups, dtype=self.dtype)((rgb - 0.5) / 0.25)
+        x = RESNETS[self.arch](width=self.width, groups=self.groups, dtype=self.dtype)((rgb - 0.5) / 0.25, cond)
         if self.pool == "gap":
             return nn.relu(nn.Dense(self.out_dim)(jnp.mean(x, axis=(1, 2)).astype(jnp.float32)))
         channels = max(self.groups, round(SPATIAL_FEATURES / (x.shape[1] * x.shape[2]) / self.groups) * self.groups)
@@ -218,6 +234,7 @@ class NetworkConfig:
     spm_hidden: tuple = (1024,)
     spm_out: int = 1024             # z_SP; paper ablation best of {256, 1024, 2048}
     spm_product: bool = False       # departure: SPM also reads z_S * z_G (a linear layer can then sum it to the cosine)
+    encoder_film: bool = False      # departure: z_O = enc(rgb | z_G), FiLM on z_G after each ResNet stage
     pointgoal: str = "none"         # POINTGOALS
     action_embed: int = 32
     core: str = "lstm"
@@ -233,6 +250,8 @@ class NetworkConfig:
             ("pointgoal", self.pointgoal in POINTGOALS, f"one of {POINTGOALS}"),
             ("core", self.core in ("lstm", "gru"), "'lstm' or 'gru'"),
             ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
+            ("encoder_film", not self.encoder_film or self.kind in ("psl", "zson"),
+             "false for kind 'semantic_only' or 'layout_only' (no goal-conditioned encoder)"),
             ("encoder_width", self.encoder_width % self.encoder_groups == 0,
              f"a multiple of encoder_groups={self.encoder_groups}"),
         ]
@@ -292,9 +311,9 @@ class NavAgent(nn.Module):
             z_s = flat(obs["z_s"])
             spm_in = [z_s, goal, z_s * goal] if c.spm_product else [z_s, goal]
             z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate(spm_in, -1))
-            feats = [z_sp, self._encoder("encoder")(flat(obs["rgb"]))]
+            feats = [z_sp, self._encoder("encoder")(flat(obs["rgb"]), goal if c.encoder_film else None)]
         elif c.kind == "zson":
-            feats = [self._encoder("encoder")(flat(obs["rgb"])), goal]
+            feats = [self._encoder("encoder")(flat(obs["rgb"]), goal if c.encoder_film else None), goal]
         elif c.kind == "semantic_only":
             feats = [flat(obs["z_s"]), goal]
         else:
