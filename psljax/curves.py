@@ -97,13 +97,19 @@ def eval_table(runs: dict[str, list[str]], report: str) -> str:
         rows = [e for e in json.load(open(path))["episodes"] if e["method"] == method]
         return {m: np.array([e[m] for e in rows], float) for m in ("success", "spl")}, len(rows)
 
+    def methods(run_dir):
+        return json.load(open(os.path.join(run_dir, "eval", f"{report}.json")))["methods"]
+
     lines = ["| agent | seeds | episodes | SR % (95 % CI) | SPL % (95 % CI) |", "| --- | --- | --- | --- | --- |"]
     first = next(iter(runs.values()))[0]
-    agent = json.load(open(os.path.join(first, "eval", f"{report}.json")))["methods"]
-    rows = [(label, dirs, next(m for m in agent if m not in ("random", "forward"))) for label, dirs in runs.items()]
-    rows += [(m, [first], m) for m in ("random", "forward") if m in agent]
+    rows = [(label, dirs, next(m for m in methods(dirs[0]) if m not in ("random", "forward")))
+            for label, dirs in runs.items()]
+    rows += [(m, [first], m) for m in ("random", "forward") if m in methods(first)]
     for label, dirs, method in rows:
         eps = [episodes(d, method) for d in dirs]
+        empty = [d for d, (_, n) in zip(dirs, eps) if n == 0]
+        if empty:
+            raise ValueError(f"{empty[0]}: eval/{report}.json has no episodes of method {method!r}")
         cells = []
         for m in ("success", "spl"):
             mean, lo, hi = bootstrap_interval([e[m] for e, _ in eps])

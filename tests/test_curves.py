@@ -9,8 +9,9 @@ import pytest
 from psljax import curves
 
 
-def _run(tmp_path, name, success, seed=0):
-    """A run folder with metrics.csv (one row per 512 steps) and an eval report of 100 episodes."""
+def _run(tmp_path, name, success, seed=0, agent="psl"):
+    """A run folder with metrics.csv (one row per 512 steps) and an eval report of 100 episodes of
+    `agent` and of the random policy."""
     run = tmp_path / name
     os.makedirs(run / "eval")
     with open(run / "metrics.csv", "w", newline="") as f:
@@ -20,8 +21,8 @@ def _run(tmp_path, name, success, seed=0):
             w.writerow([512 * (i + 1), "" if np.isnan(s) else s, s / 2, 10])
     rng = np.random.default_rng(seed)
     eps = [{"method": m, "success": float(v), "spl": float(v) * 0.5}
-           for m, p in (("psl", 0.3), ("random", 0.05)) for v in rng.random(100) < p]
-    json.dump({"methods": {"psl": {}, "random": {}}, "episodes": eps}, open(run / "eval" / "imagenav-image.json", "w"))
+           for m, p in ((agent, 0.3), ("random", 0.05)) for v in rng.random(100) < p]
+    json.dump({"methods": {agent: {}, "random": {}}, "episodes": eps}, open(run / "eval" / "imagenav-image.json", "w"))
     return str(run)
 
 
@@ -69,3 +70,15 @@ def test_runs_of_different_lengths_each_report_their_own_last_window(tmp_path):
     # short: rows at 512 * (17..20) steps lie in its last 2048-step window
     assert summary["short"]["episode/success"] == pytest.approx(100 * np.linspace(0.0, 0.5, 20)[16:].mean())
     assert summary["long"]["episode/success"] == pytest.approx(20.0)
+
+
+def test_eval_table_reads_each_rows_own_agent(tmp_path):
+    """A row of another agent kind reads that kind's episodes; a report without them is an error."""
+    psl = _run(tmp_path, "psl", np.full(10, 0.1), seed=1)
+    sem = _run(tmp_path, "sem", np.full(10, 0.1), seed=2, agent="semantic_only")
+    text = curves.eval_table({"psl": [psl], "sem": [sem]}, "imagenav-image")
+    episodes = json.load(open(os.path.join(sem, "eval", "imagenav-image.json")))["episodes"]
+    want = 100 * np.mean([e["success"] for e in episodes if e["method"] == "semantic_only"])
+    assert f"| sem | 1 | 100 | {want:.1f} (" in text
+    with pytest.raises(ValueError, match="no episodes of method 'psl'"):
+        curves.eval_table({"mixed": [psl, sem]}, "imagenav-image")
