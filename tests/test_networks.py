@@ -163,31 +163,35 @@ def test_spatial_encoder_keeps_the_map(size):
 
 
 def test_film_encoder_conditions_every_stage_on_the_goal():
-    """agent.encoder_film: starts as the unconditioned encoder (zero affine), and after each ResNet
-    stage computes x * (1 + gamma) + beta with [gamma, beta] = c W + b (NumPy on the captured map);
+    """agent.encoder_film: after each ResNet stage x * (1 + gamma) + beta with [gamma, beta] = c W + b
+    (NumPy on the captured stage maps); zero at initialisation, so the stages start unconditioned;
     the goal then moves z_O, and kinds without a goal embedding refuse it."""
     enc = networks.ObservationEncoder("resnet9", 8, 4, 32, 16)
     rgb, goal = jax.random.uniform(jax.random.key(0), (2, 32, 32, 3)), jax.random.normal(jax.random.key(1), (2, D))
-    params = enc.init(jax.random.key(2), rgb, goal)["params"]
+    params = jax.jit(enc.init)(jax.random.key(2), rgb, goal)["params"]
     films = [k for k in params["ResNet_0"] if k.startswith("film")]
     assert films == [f"film{i}" for i in range(4)]
-    plain = {k: v for k, v in params["ResNet_0"].items() if not k.startswith("film")}
-    np.testing.assert_allclose(enc.apply({"params": params}, rgb, goal),
-                               enc.apply({"params": dict(params, ResNet_0=plain)}, rgb), atol=1e-6)
+    run = jax.jit(lambda p, c: enc.apply({"params": p}, rgb, c, capture_intermediates=True))
+
+    def stages(p, c):
+        out, inter = run(p, c)
+        maps = inter["intermediates"]["ResNet_0"]
+        return out, [(maps[f"BasicBlock_{i}"]["__call__"][0], maps[f"film{i}"]["__call__"][0]) for i in range(4)]
+
+    for block, film in stages(params, goal)[1]:
+        np.testing.assert_array_equal(film, block)
     rng = np.random.default_rng(0)
     for k in films:
         a = params["ResNet_0"][k]["affine"]
         params["ResNet_0"][k]["affine"] = {n: jnp.asarray(rng.normal(size=v.shape) * 0.1, jnp.float32) for n, v in a.items()}
-    _, inter = enc.apply({"params": params}, rgb, goal, capture_intermediates=True)
-    block_out = inter["intermediates"]["ResNet_0"]["BasicBlock_1"]["__call__"][0]
-    film_out = inter["intermediates"]["ResNet_0"]["film1"]["__call__"][0]
-    a = params["ResNet_0"]["film1"]["affine"]
-    gb = np.asarray(goal) @ np.asarray(a["kernel"]) + np.asarray(a["bias"])
-    gamma, beta = gb[:, :16], gb[:, 16:]
-    np.testing.assert_allclose(film_out, np.asarray(block_out) * (1 + gamma[:, None, None]) + beta[:, None, None],
-                               rtol=1e-5, atol=1e-5)
-    moved = enc.apply({"params": params}, rgb, goal + 1.0)
-    assert not np.allclose(moved, enc.apply({"params": params}, rgb, goal), atol=1e-4)
+    out, maps = stages(params, goal)
+    for k, (block, film) in zip(films, maps):
+        a = params["ResNet_0"][k]["affine"]
+        gb = np.asarray(goal) @ np.asarray(a["kernel"]) + np.asarray(a["bias"])
+        gamma, beta = np.split(gb, 2, axis=-1)
+        np.testing.assert_allclose(film, np.asarray(block) * (1 + gamma[:, None, None]) + beta[:, None, None],
+                                   rtol=1e-5, atol=1e-5)
+    assert not np.allclose(stages(params, goal + 1.0)[0], out, atol=1e-4)
     cfg = networks.NetworkConfig(kind="psl", core="gru", encoder_film=True, **SMALL)
     agent = networks.NavAgent(cfg)
     obs = make_obs(cfg, jax.random.key(3))
