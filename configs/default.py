@@ -8,10 +8,11 @@ checkpoint path) switches to open_clip weights.
 
 It learns visibly but cannot reach the issue 9 target in its budget. With its one departure, the
 auxiliary goal-position loss (`agent.pointgoal=aux`: a training-only head predicts where the goal
-is; the policy never reads it), it reaches 10.2 % ImageNav success on 200 val episodes (10
-held-out 2-room houses, goals 1-3 m away; 3 training seeds, 95 % interval 6.8-13.8), and its
-training success climbs to 20 % in the last 30k steps. Without the loss: 5.5 % (3.0-8.5). Random
-policy 3.0 %, forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind this.
+is; the policy never reads it), and time-limit steps treated as terminal (habitat-baselines), it
+reaches 12.0 % ImageNav success on 200 val episodes (10 held-out 2-room houses, goals 1-3 m away;
+3 training seeds, 95 % interval 8.2-16.2), and its training success climbs to 20 % in the last
+30k steps. Without the loss: 5.5 % (3.0-8.5). Random policy 3.0 %, forward-only 0 %; the target
+is 40 %. docs/LEARNING.md has the runs behind this.
 """
 from configs.base import base_config
 

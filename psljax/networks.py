@@ -5,6 +5,8 @@ One `NavAgent` serves four agent kinds, chosen by `NetworkConfig.kind`:
   zson           core input z_O ⊕ z_G ⊕ emb(a_{t-1})         (no CLIP observation, no SPM)
   semantic_only  core input z_S ⊕ z_G ⊕ emb(a_{t-1})         (two frozen CLIP towers)
   layout_only    core input enc(sobel(rgb)) ⊕ enc_g(sobel(goal_rgb)) ⊕ emb(a_{t-1})
+With agent.encoder_film (our departure) the learnable encoder of psl and zson is enc(rgb | z_G),
+FiLM-conditioned on the goal embedding after each ResNet stage.
 z_S, the frozen CLIP embedding of the observation, is an *input* (computed outside with the
 frozen CLIP params, never trained), so the agent's params hold only trainable weights.
 
