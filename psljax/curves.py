@@ -90,26 +90,30 @@ def eval_table(runs: dict[str, list[str]], report: str) -> str:
     one row per label (its runs are seeds), plus the random and forward-only rows of the first run."""
     import json
 
-    def episodes(run_dir, method):
-        path = os.path.join(run_dir, "eval", f"{report}.json")
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"{run_dir}: no eval/{report}.json (run eval.py on it first)")
-        rows = [e for e in json.load(open(path))["episodes"] if e["method"] == method]
-        return {m: np.array([e[m] for e in rows], float) for m in ("success", "spl")}, len(rows)
+    reports = {}
 
-    def methods(run_dir):
-        return json.load(open(os.path.join(run_dir, "eval", f"{report}.json")))["methods"]
+    def load(run_dir):
+        """The run's eval report, read once."""
+        if run_dir not in reports:
+            path = os.path.join(run_dir, "eval", f"{report}.json")
+            if not os.path.isfile(path):
+                raise FileNotFoundError(f"{run_dir}: no eval/{report}.json (run eval.py on it first)")
+            reports[run_dir] = json.load(open(path))
+        return reports[run_dir]
+
+    def episodes(run_dir, method):
+        rows = [e for e in load(run_dir)["episodes"] if e["method"] == method]
+        if not rows:
+            raise ValueError(f"{run_dir}: eval/{report}.json has no episodes of method {method!r}")
+        return {m: np.array([e[m] for e in rows], float) for m in ("success", "spl")}, len(rows)
 
     lines = ["| agent | seeds | episodes | SR % (95 % CI) | SPL % (95 % CI) |", "| --- | --- | --- | --- | --- |"]
     first = next(iter(runs.values()))[0]
-    rows = [(label, dirs, next(m for m in methods(dirs[0]) if m not in ("random", "forward")))
+    rows = [(label, dirs, next(m for m in load(dirs[0])["methods"] if m not in ("random", "forward")))
             for label, dirs in runs.items()]
-    rows += [(m, [first], m) for m in ("random", "forward") if m in methods(first)]
+    rows += [(m, [first], m) for m in ("random", "forward") if m in load(first)["methods"]]
     for label, dirs, method in rows:
         eps = [episodes(d, method) for d in dirs]
-        empty = [d for d, (_, n) in zip(dirs, eps) if n == 0]
-        if empty:
-            raise ValueError(f"{empty[0]}: eval/{report}.json has no episodes of method {method!r}")
         cells = []
         for m in ("success", "spl"):
             mean, lo, hi = bootstrap_interval([e[m] for e, _ in eps])

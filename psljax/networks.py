@@ -309,13 +309,14 @@ class NavAgent(nn.Module):
         t, b = first.shape
         flat = lambda x: x.reshape((t * b,) + x.shape[2:])  # noqa: E731
         goal = flat(obs["goal"]) if "goal" in c.inputs else None
+        cond = goal if c.encoder_film else None  # what the learnable encoder is conditioned on
         if c.kind == "psl":
             z_s = flat(obs["z_s"])
             spm_in = [z_s, goal, z_s * goal] if c.spm_product else [z_s, goal]
             z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate(spm_in, -1))
-            feats = [z_sp, self._encoder("encoder")(flat(obs["rgb"]), goal if c.encoder_film else None)]
+            feats = [z_sp, self._encoder("encoder")(flat(obs["rgb"]), cond)]
         elif c.kind == "zson":
-            feats = [self._encoder("encoder")(flat(obs["rgb"]), goal if c.encoder_film else None), goal]
+            feats = [self._encoder("encoder")(flat(obs["rgb"]), cond), goal]
         elif c.kind == "semantic_only":
             feats = [flat(obs["z_s"]), goal]
         else:
