@@ -28,9 +28,7 @@ def apply_ablation(config, row: str):
     """config with Table 4 row `row` applied (name suffixed); unknown rows are an error listing them."""
     if row not in ABLATIONS:
         raise ValueError(f"unknown ablation row {row!r}: one of {sorted(ABLATIONS)}")
-    for key, value in ABLATIONS[row].items():
-        section, field = key.split(".")
-        config[section][field] = value
+    config.update_from_flattened_dict(ABLATIONS[row])
     if row:
         config.name = f"{config.name}-{row}"
     return config

@@ -6,7 +6,7 @@ Every recipe starts from `base_config()` and overrides what it changes. Sections
 agent (psljax.networks.NetworkConfig), clip (the frozen VLM), env (houses, task, camera),
 store (goal-view selection, paper Eq. 1), ppo, augment, support_bank, log.
 """
-from ml_collections import ConfigDict
+from ml_collections import ConfigDict, config_dict
 
 from envs.config import CameraConfig, TaskConfig
 from psljax import goal_store, support_bank
@@ -31,7 +31,11 @@ def base_config() -> ConfigDict:
         action_embed=32, core="lstm", core_hidden=512, core_layers=2,
         dtype="float32",
     ))
-    c.clip = ConfigDict(dict(name="RN50", pretrained="openai", seed=0, dtype="float32"))
+    # pretrained: an open_clip tag or checkpoint path; None or "" (`--config.clip.pretrained=`) is the
+    # model's own choice (random weights, the shipped file for psljax/world-small). A str placeholder,
+    # so that a recipe's None can still be overridden from the command line.
+    c.clip = ConfigDict(dict(name="RN50", pretrained=config_dict.placeholder(str), seed=0, dtype="float32"))
+    c.clip.pretrained = "openai"
 
     c.env = ConfigDict(dict(
         houses="train:800",                # split:count of procedural houses (envs.scene.house_seeds)

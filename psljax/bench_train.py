@@ -28,14 +28,12 @@ def main(argv=None) -> dict:
 
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--config", default=recipes.DEFAULT_CONFIG)
     p.add_argument("--num-envs", type=int, default=0, help="overrides ppo.num_envs")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--cache-dir", default=".cache")
     p.add_argument("--json", default="", help="also write the figures to this file")
     p.add_argument("--random-clip", action="store_true", help="random CLIP weights (clip.pretrained=None; offline)")
-    args, overrides = recipes.parse_with_overrides(p, argv)
-    config = recipes.apply_overrides(recipes.load_config_file(args.config), overrides)
+    args, config, _, _ = recipes.parse_with_config(p, argv)
     if args.num_envs:
         config.ppo.num_envs = args.num_envs
     if args.random_clip:

@@ -160,10 +160,8 @@ def _main(argv=None) -> None:
 
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(prog="python -m psljax.experiment", description=_main.__doc__.split("\n")[0])
-    p.add_argument("--config", default=recipes.DEFAULT_CONFIG)
     p.add_argument("--cache-dir", default=".cache")
-    args, overrides = recipes.parse_with_overrides(p, argv)
-    config = recipes.apply_overrides(recipes.load_config_file(args.config), overrides)
+    args, config, _, _ = recipes.parse_with_config(p, argv)
     _, seeds, _, _, store = world(config, args.cache_dir)
     print(f"{len(seeds)} houses, goal-view store {store.embeddings.shape} under {args.cache_dir}")
 

@@ -31,6 +31,7 @@ import os
 import zipfile
 from typing import Callable, Sequence
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,10 +59,11 @@ def view_entropy(view_emb: jax.Array, text_emb: jax.Array, temperature: float = 
     p_c = softmax_c(tau cos(v, q_c)); returns H = -(1 / log C) sum_c p_c log p_c, (...) in [0, 1]:
     1 for a uniform distribution, 0 for a one-hot one.
     """
-    if text_emb.ndim != 2 or text_emb.shape[0] < 2:
-        raise ValueError(f"view_entropy: text_emb must be (C >= 2, D), got shape {text_emb.shape}")
-    if view_emb.shape[-1] != text_emb.shape[1]:
-        raise ValueError(f"view_entropy: view dim {view_emb.shape[-1]} != text dim {text_emb.shape[1]}")
+    chex.assert_rank(text_emb, 2, custom_message="view_entropy: text_emb must be (C >= 2, D)")
+    chex.assert_axis_dimension_gteq(text_emb, 0, 2, custom_message="view_entropy: text_emb must be (C >= 2, D)")
+    d = text_emb.shape[1]
+    chex.assert_shape(view_emb, (..., d), custom_message=f"view_entropy: view_emb must be (..., {d}) "
+                      "with D the text embeddings' dim")
     check_temperature(temperature, "view_entropy")
     v = l2_normalize(view_emb)
     q = l2_normalize(text_emb)

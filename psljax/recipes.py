@@ -1,16 +1,17 @@
 """Recipes: a config file (`configs/*.py`, optionally `file.py:variant`) and `--config.<key>=<value>`
-overrides into one ConfigDict, the way ml_collections' config flags read them. Used by train.py,
-the benchmarks and the GPU scripts."""
+overrides into one locked ConfigDict, through ml_collections' config flags. Used by train.py, the
+benchmarks and the store prebuild."""
 from __future__ import annotations
 
-import ast
 import difflib
 import importlib.util
 import inspect
 import os
+import re
 import sys
 
-from ml_collections import ConfigDict
+from absl import flags
+from ml_collections import ConfigDict, config_flags
 
 DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "default.py")
 
@@ -57,52 +58,42 @@ def flat_keys(config: ConfigDict, prefix: str = "") -> list[str]:
     return out
 
 
-def _parse_value(text: str, current, key: str):
-    """Command-line text -> a value of the type of `current` (ml_collections override style)."""
-    if isinstance(current, bool):
-        if text.lower() in ("true", "1", "yes"):
-            return True
-        if text.lower() in ("false", "0", "no"):
-            return False
-        raise ValueError(f"--config.{key}={text}: expected true or false")
-    if isinstance(current, str):
-        return None if text == "None" else text  # e.g. clip.pretrained=None: random weights
-    try:
-        value = ast.literal_eval(text)
-    except (ValueError, SyntaxError) as err:
-        if current is None:
-            return text
-        raise ValueError(f"--config.{key}={text}: not a {type(current).__name__} literal") from err
-    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if isinstance(current, (tuple, list)) and isinstance(value, (tuple, list)):
-        value = tuple(value)
-    if current is not None and not isinstance(value, type(current)):
-        raise ValueError(f"--config.{key}={text}: expected a {type(current).__name__}, got {type(value).__name__}")
-    return value
+CONFIG_ITEM = re.compile(r"--config(=|\.|$)")
 
 
-def parse_with_overrides(parser, argv: list[str]) -> tuple:
-    """(parser's namespace of argv without the --config.<key>=<value> items, those items) for
-    `apply_overrides`: the command lines of train.py, the benchmarks and the store prebuild."""
-    overrides = [a for a in argv if a.startswith("--config.")]
-    return parser.parse_args([a for a in argv if not a.startswith("--config.")]), overrides
-
-
-def apply_overrides(config: ConfigDict, overrides: list[str]) -> ConfigDict:
-    """Apply '--config.a.b=value' overrides; an unknown key is an error naming the closest one."""
-    valid = flat_keys(config)
-    for item in overrides:
-        body = item[len("--config."):]
-        key, sep, text = body.partition("=")
-        if not sep:
+def parse_with_config(parser, argv: list[str], default: str = DEFAULT_CONFIG) -> tuple:
+    """argv -> (the script's own flags parsed by `parser`, the locked config, the overrides
+    {key: value}, whether --config was given). `--config=FILE[:variant]` (or `--config FILE`) and
+    `--config.<key>=<value>` go to ml_collections' config flag (`config_flags.DEFINE_config_file`,
+    lock_config=True): it loads the file, parses each value by the type of its field, applies it
+    and locks the config. The rest goes to `parser`. Errors are one line naming the file or key:
+    `load_config_file` checks the file first, and an unknown key names the closest one."""
+    ours, rest, keys, spec = [], [], [], None
+    items = iter(argv)
+    for item in items:
+        if item == "--config":
+            item = f"--config={next(items, '')}"
+        if not CONFIG_ITEM.match(item):
+            rest.append(item)
+        elif item.startswith("--config="):
+            ours.append(item)
+            spec = item.split("=", 1)[1]
+        elif "=" in item:
+            ours.append(item)
+            keys.append(item[len("--config."):].split("=", 1)[0])
+        else:
             raise ValueError(f"{item}: expected --config.<key>=<value>")
+    args = parser.parse_args(rest)
+    valid = flat_keys(load_config_file(spec or default))
+    for key in keys:
         if key not in valid:
             close = difflib.get_close_matches(key, valid, n=1, cutoff=0.0)
             raise ValueError(f"unknown config key {key!r}" + (f"; did you mean {close[0]!r}?" if close else ""))
-        *sections, field = key.split(".")
-        node = config
-        for s in sections:
-            node = node[s]
-        node[field] = _parse_value(text, node[field], key)
-    return config
+    values = flags.FlagValues()
+    argv = [parser.prog, *ours]
+    config_flags.DEFINE_config_file("config", default, flag_values=values, lock_config=True, sys_argv=argv)
+    try:
+        values(argv)
+    except flags.Error as err:  # a value that does not parse as its field's type
+        raise ValueError(str(err).splitlines()[0]) from None
+    return args, values.config, dict(config_flags.get_override_values(values["config"])), spec is not None

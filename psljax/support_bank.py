@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import functools
 
+import chex
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -113,13 +114,14 @@ def add_to_bank(bank: SupportBank, candidates, chunk_size: int = 1024) -> Suppor
     """Offer (N, D) candidate embeddings to `bank` in row order (Sec. 4.4 rule, see module doc).
 
     Candidates are L2-normalised and cast to the bank's dtype before comparison, so membership is
-    decided on the values that are stored. Raises ValueError on a dimension mismatch or non-finite
-    candidates. Deterministic: the same candidates in the same order give the same bank.
+    decided on the values that are stored. Raises AssertionError on a shape mismatch and ValueError
+    on non-finite or all-zero candidates. Deterministic: the same candidates in the same order give
+    the same bank.
     """
     candidates = np.asarray(candidates, np.float32)
-    if candidates.ndim != 2 or candidates.shape[1] != bank.embeddings.shape[1]:
-        raise ValueError(f"support bank candidates must be (N, {bank.embeddings.shape[1]}), got "
-                         f"{candidates.shape}")
+    d = bank.embeddings.shape[1]
+    chex.assert_shape(candidates, (None, d), custom_message=f"add_to_bank: candidates must be (N, {d}) "
+                      "with D the bank's embedding dim")
     if not np.all(np.isfinite(candidates)):
         rows = np.flatnonzero(~np.all(np.isfinite(candidates), axis=1))
         raise ValueError(f"support bank candidates hold non-finite values in rows {rows[:8].tolist()}")
@@ -180,11 +182,12 @@ def semantic_expansion(query: jax.Array, bank: jax.Array, temperature: float, ma
     n, d = bank.shape
     if n == 0:
         raise ValueError("semantic_expansion: the bank is empty (N = 0); Eq. 3 needs at least one member")
-    if query.shape[-1] != d:
-        raise ValueError(f"semantic_expansion: query dim {query.shape[-1]} != bank dim {d}")
+    chex.assert_shape(query, (..., d), custom_message=f"semantic_expansion: query must be (..., {d}) "
+                      "with D the bank's embedding dim")
     check_temperature(temperature, "semantic_expansion")
-    if mask is not None and mask.shape != (n,):
-        raise ValueError(f"semantic_expansion: mask shape {mask.shape} != ({n},)")
+    if mask is not None:
+        chex.assert_shape(mask, (n,), custom_message=f"semantic_expansion: mask must be ({n},) with N the "
+                          "bank's row count")
     if chunk_size is not None and chunk_size < 1:
         raise ValueError(f"semantic_expansion: chunk_size = {chunk_size} must be >= 1 (or None)")
     lead = query.shape[:-1]
@@ -220,8 +223,8 @@ def nearest_neighbour(query: jax.Array, bank: jax.Array, mask: jax.Array | None 
     query (..., D), bank (N, D), mask (N,) bool. Returns (..., D) float32 bank rows. Jittable.
     """
     d = bank.shape[1]
-    if query.shape[-1] != d:
-        raise ValueError(f"nearest_neighbour: query dim {query.shape[-1]} != bank dim {d}")
+    chex.assert_shape(query, (..., d), custom_message=f"nearest_neighbour: query must be (..., {d}) "
+                      "with D the bank's embedding dim")
     cos = l2_normalize(query) @ l2_normalize(bank).T
     if mask is not None:
         cos = jnp.where(mask, cos, -jnp.inf)
@@ -240,15 +243,15 @@ def retrieve_goal(bank: SupportBank, query, temperature: float, *, nearest: bool
     """Goal embeddings (..., D) for text queries (..., D): Eq. 3 (or the nearest member when
     `nearest`), then L2-normalised like the image goal embeddings the agent was trained on.
 
-    The Python boundary for retrieval: raises ValueError for an empty bank, a dimension mismatch or
-    non-finite queries before anything compiles.
+    The Python boundary for retrieval: before anything compiles, raises ValueError for an empty
+    bank or non-finite queries and AssertionError for a dimension mismatch.
     """
     query = jnp.asarray(query, jnp.float32)
     if int(bank.count) == 0:
         raise ValueError("support bank is empty: semantic expansion needs at least one member")
-    if query.shape[-1] != bank.embeddings.shape[1]:
-        raise ValueError(f"retrieve_goal: query dim {query.shape[-1]} != support bank dim "
-                         f"{bank.embeddings.shape[1]}")
+    d = bank.embeddings.shape[1]
+    chex.assert_shape(query, (..., d), custom_message=f"retrieve_goal: query must be (..., {d}) "
+                      "with D the support bank's embedding dim")
     if not bool(jnp.all(jnp.isfinite(query))):
         raise ValueError("retrieve_goal: query holds non-finite values")
     check_temperature(temperature, "retrieve_goal")

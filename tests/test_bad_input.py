@@ -99,7 +99,7 @@ TRAIN_OVERRIDES = [
     ("env.angle_reward=atg", "env.angle_reward = 'atg'"),
     ("ppo.truncation=value", "ppo.truncation = 'value'"),
     ("agent.encoder_pool=max", "agent.encoder_pool = 'max'"),
-    ("agent.spm_product=2", "agent.spm_product=2: expected true or false"),
+    ("agent.spm_product=2", "--config.agent.spm_product=2: ('Non-boolean argument to boolean flag'"),
     ("env.houses=train:0", "env.houses = 'train:0'"),
     ("env.houses=attic:2", "env.houses = 'attic:2'"),
     ("env.houses=val:100000:1", "env.houses = 'val:100000:1': house_seeds"),
@@ -118,7 +118,8 @@ TRAIN_OVERRIDES = [
     ("total_steps=0", "total_steps = 0"),
     ("name=a/b", "name = 'a/b'"),
     ("ppo.lrr=1", "unknown config key 'ppo.lrr'"),
-    ("ppo.lr=fast", "ppo.lr=fast: not a float literal"),
+    ("ppo.lr=fast", "--config.ppo.lr=fast: could not convert string to float"),
+    ("ppo.num_envs=1.5", "--config.ppo.num_envs=1.5: invalid literal for int"),
 ]
 
 

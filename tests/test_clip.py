@@ -8,6 +8,7 @@ BatchNorm statistics measured on images first, so that folding and every branch 
 import dataclasses
 import json
 
+import chex
 from flax.errors import ScopeParamShapeError
 import jax
 import jax.numpy as jnp
@@ -101,7 +102,8 @@ def _rel(a, b):
 
 
 def _assert_parity(ours, ref, tol=1e-4):
-    assert ours.shape == ref.shape and ours.dtype == np.float32
+    chex.assert_equal_shape([ours, ref])
+    chex.assert_type(ours, np.float32)
     assert _rel(ours, ref).max() <= tol, _rel(ours, ref)
     # not degenerate: different inputs give clearly different, non-zero embeddings
     assert np.linalg.norm(ref, axis=-1).min() > 1e-3
@@ -155,7 +157,7 @@ def _bf16_close_to_f32(bundle, images):
     bf16 = dataclasses.replace(bundle, image_module=bundle.image_module.clone(dtype=jnp.bfloat16))
     ref = _encode_image(bundle, images)
     ours = _encode_image(bf16, images)
-    assert ours.dtype == np.float32
+    chex.assert_type(ours, np.float32)
     cos = (ours * ref).sum(-1) / np.linalg.norm(ours, axis=-1) / np.linalg.norm(ref, axis=-1)
     assert cos.min() > 0.99, cos
     assert _rel(ours, ref).max() > 1e-5  # really ran in bfloat16
@@ -210,7 +212,7 @@ def test_preprocess_matches_torchvision_resize_and_normalise():
         ours = np.asarray(preprocess(jnp.asarray(images), 64, mean, std, method))
         x = TF.resize(torch.from_numpy(images).permute(0, 3, 1, 2), [64, 64], interpolation=mode, antialias=True)
         ref = TF.normalize(x, mean, std).permute(0, 2, 3, 1).numpy()
-        assert ours.shape == (2, 64, 64, 3)
+        chex.assert_shape(ours, (2, 64, 64, 3))
         np.testing.assert_allclose(ours, ref, atol=5e-5, err_msg=f"{size} px {method}")
     same = _images(1, 64)
     np.testing.assert_allclose(np.asarray(preprocess(jnp.asarray(same), 64, mean, std)),
@@ -220,7 +222,8 @@ def test_preprocess_matches_torchvision_resize_and_normalise():
 def test_tokenize_equals_open_clip():
     ours = tokenize(TEXTS)
     ref = open_clip.get_tokenizer("RN50")(TEXTS).numpy()
-    assert ours.dtype == np.int32 and ours.shape == (3, 77)
+    chex.assert_type(ours, np.int32)
+    chex.assert_shape(ours, (3, 77))
     np.testing.assert_array_equal(ours, ref)
     np.testing.assert_array_equal(tokenize("a chair"), ref[:1])
 

@@ -7,6 +7,7 @@ import gzip
 import json
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -134,8 +135,10 @@ def test_goal_pool_spreads_goals_over_the_main_floor(houses, grids):
 
 
 def test_episode_space_pads_houses_to_common_shapes(space, grids):
-    assert space.free.shape == (2, 50, 120) and space.goal_field.shape == (2, 4, 50, 120)
-    assert space.goal_field.dtype == jnp.float16 and space.cell == 0.05
+    chex.assert_shape(space.free, (2, 50, 120))
+    chex.assert_shape(space.goal_field, (2, 4, 50, 120))
+    chex.assert_type(space.goal_field, jnp.float16)
+    assert space.cell == 0.05
     np.testing.assert_array_equal(np.asarray(space.free[1, :, :60]), np.asarray(grids[1].free))
     assert not np.asarray(space.free[1, :, 60:]).any()
     assert (np.asarray(space.goal_field[1, :, :, 60:]) == geodesic.UNREACHABLE).all()
@@ -154,7 +157,8 @@ def sampled(space):
 def test_device_episodes_respect_range_and_are_collision_free(houses, grids, space, sampled):
     house, ep, _ = sampled
     start, yaw, goal, geo = (np.asarray(x) for x in ep)
-    assert start.shape == (256, 2) and goal.dtype == np.int32
+    chex.assert_shape(start, (256, 2))
+    chex.assert_type(goal, np.int32)
     assert ((geo >= 1.5) & (geo <= 3.0)).all()
     assert ((yaw >= -math.pi) & (yaw < math.pi)).all() and yaw.std() > 1.0
     radius = AgentConfig().radius
@@ -368,7 +372,7 @@ def test_eval_episodes_gather_distances_on_device(furnished, datasets):
         yaw = [episodes.quaternion_yaw(ep["start_rotation"]) for ep in eps]
         np.testing.assert_allclose(np.asarray(ev.start_yaw), yaw, atol=1e-6)
         if task == "objectnav":  # one field per category of the house
-            assert ev.goal_field.shape[0] == len({ep["object_category"] for ep in eps})
+            chex.assert_axis_dimension(ev.goal_field, 0, len({ep["object_category"] for ep in eps}))
         if task == "instancenav":
             np.testing.assert_allclose(np.asarray(ev.camera_hfov_deg), [ep["goal_camera"]["hfov_deg"] for ep in eps])
 

@@ -3,6 +3,7 @@ per-cell loop with point-in-polygon and point-to-segment distances, and a heapq 
 import heapq
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -243,7 +244,8 @@ def test_device_lookup_is_a_jittable_gather(scene, grid):
     xy = rng.uniform([-0.5, -0.5], [6.5, 3.0], (8, 5, 2)).astype(np.float32)
     lookup = jax.jit(jax.vmap(geodesic.lookup, in_axes=(None, None, None, 0)), static_argnums=2)
     got = lookup(jnp.asarray(dev), jnp.asarray(grid.origin), grid.cell, jnp.asarray(xy))
-    assert got.shape == (8, 5) and got.dtype == jnp.float32
+    chex.assert_shape(got, (8, 5))
+    chex.assert_type(got, jnp.float32)
     for p, g in zip(xy.reshape(-1, 2), np.asarray(got).reshape(-1)):
         iy, ix = geodesic.world_to_cell_np(grid, p)
         inside = 0 <= iy < grid.shape[0] and 0 <= ix < grid.shape[1]

@@ -4,6 +4,7 @@ CLIP against open_clip torch."""
 import dataclasses
 import math
 
+import chex
 import jax.numpy as jnp
 import numpy as np
 import open_clip
@@ -38,7 +39,7 @@ def test_view_entropy_matches_numpy(tau):
     rng = np.random.default_rng(0)
     v, q = rng.normal(size=(3, 5, 24)), rng.normal(size=(6, 24)) * 4.0
     got = gs.view_entropy(jnp.asarray(v, jnp.float32), jnp.asarray(q, jnp.float32), tau)
-    assert got.shape == (3, 5)
+    chex.assert_shape(got, (3, 5))
     np.testing.assert_allclose(got, numpy_entropy(v, q, tau), rtol=2e-4, atol=1e-5)
 
 
@@ -49,9 +50,9 @@ def test_view_entropy_limits_and_errors():
     one_hot = gs.view_entropy(3.0 * q[2], q, 100.0)  # cos 1 vs 0 at tau 100: p ~ 1 - 5e-43
     assert 0.0 <= float(one_hot) < 1e-6
     np.testing.assert_allclose(gs.view_entropy(uniform, jnp.eye(2, 8), 100.0), 1.0, rtol=1e-6)  # / log 2
-    with pytest.raises(ValueError, match="view dim 5"):
+    with pytest.raises(AssertionError, match=r"view_entropy: view_emb must be \(\.\.\., 8\)"):
         gs.view_entropy(jnp.ones((4, 5)), q, 100.0)
-    with pytest.raises(ValueError, match="C >= 2"):
+    with pytest.raises(AssertionError, match=r"view_entropy: text_emb must be \(C >= 2, D\)"):
         gs.view_entropy(jnp.ones((4, 8)), q[:1], 100.0)
 
 
@@ -64,7 +65,7 @@ def test_select_views_and_grid():
     with pytest.raises(ValueError, match="k = 37"):
         gs.select_views(jnp.asarray(ent), 37)
     yaw, pitch = gs.view_grid(12, (0.0, -30.0, 30.0))
-    assert yaw.shape == pitch.shape == (36,)
+    chex.assert_shape([yaw, pitch], (36,))
     np.testing.assert_allclose(np.degrees(yaw[:12]), np.arange(12) * 30.0, atol=1e-4)
     np.testing.assert_allclose(np.degrees(pitch), np.repeat([0.0, -30.0, 30.0], 12), atol=1e-4)
     s = gs.StoreSettings(clip_id="x", temperature=100.0, gvs=False)
@@ -86,7 +87,8 @@ def test_keep_goal_views_vs_numpy():
     np.testing.assert_allclose(kept["yaw"], pick(yaw), rtol=1e-6)
     np.testing.assert_allclose(kept["pitch"], pick(pitch), rtol=1e-6)
     unit = emb / np.linalg.norm(emb, axis=-1, keepdims=True)
-    assert kept["embeddings"].dtype == np.float16 and kept["embeddings"].shape == (3, 10, 16)
+    chex.assert_type(kept["embeddings"], np.float16)
+    chex.assert_shape(kept["embeddings"], (3, 10, 16))
     np.testing.assert_allclose(kept["embeddings"], np.take_along_axis(unit, order[..., None], 1), atol=1e-3)
     zson = gs.keep_goal_views(emb[:, :4], yaw[:, :4], pitch[:, :4], text, gs.StoreSettings("x", 30.0, gvs=False))
     np.testing.assert_allclose(zson["yaw"], yaw[:, :4], rtol=1e-6)
@@ -144,7 +146,7 @@ def test_store_checks_shapes_and_values(tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         gs.stack_stores([store, random_store(settings=gs.StoreSettings("y", 14.3, image_size=32))])
     both = gs.stack_stores([store, random_store(seed=1)])
-    assert both.embeddings.shape == (4, 3, 10, 8)
+    chex.assert_shape(both.embeddings, (4, 3, 10, 8))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -192,7 +194,8 @@ def test_build_house_store_matches_direct_renders(tiny_clip):
     scene = tiny_house(0)
     goal_xy = np.array([[2.5, 2.0], [1.5, 3.0]], np.float32)
     store = gs.build_house_store(scene, goal_xy, gs.make_view_embedder(clip, settings), text, settings, batch_size=16)
-    assert store.embeddings.shape == (1, 2, 5, 32) and store.house_seeds.tolist() == [0]
+    chex.assert_shape(store.embeddings, (1, 2, 5, 32))
+    assert store.house_seeds.tolist() == [0]
 
     # Reference: the 18 candidate views of each goal posed by hand, rendered as one batch (the
     # builder pads its batches of 16 across goals) and embedded by open_clip torch.
@@ -225,7 +228,8 @@ def test_build_store_resumes(tiny_clip, tmp_path):
     assert gs.build_store([3], clip, settings, out, **kw) == [3]  # "interrupted" after one house
     assert gs.build_store([3, 4], clip, settings, out, **kw) == [4]
     store = gs.load_goal_store(out, clip_id=clip.model_id, settings=settings)
-    assert store.house_seeds.tolist() == [3, 4] and store.embeddings.shape == (2, 2, 4, 32)
+    assert store.house_seeds.tolist() == [3, 4]
+    chex.assert_shape(store.embeddings, (2, 2, 4, 32))
     np.testing.assert_array_equal(store.goal_xy[0], gs.house_goal_points(tiny_house(3), 2))
     assert gs.build_store([3, 4], clip, settings, out, **kw) == []
     with pytest.raises(ValueError, match="other settings: image_size"):
@@ -280,7 +284,8 @@ def test_cli_build_and_report(tiny_clip, tmp_path, capsys):
         gvs = gs.load_goal_store(str(tmp_path / "gvs.npz"), clip_id=tiny_clip[1].model_id)
         zson = gs.load_goal_store(str(tmp_path / "zson.npz"))
         assert gvs.house_seeds.tolist() == zson.house_seeds.tolist() == house_seeds("train", 1)
-        assert gvs.embeddings.shape == (1, 2, 3, 32) and zson.embeddings.shape == (1, 2, 4, 32)
+        chex.assert_shape(gvs.embeddings, (1, 2, 3, 32))
+        chex.assert_shape(zson.embeddings, (1, 2, 4, 32))
         assert set(np.round(np.degrees(gvs.pitch.ravel()))) <= {0.0, 30.0}
         assert np.all(np.diff(gvs.entropy, axis=-1) >= 0)  # lowest entropy first
         np.testing.assert_array_equal(gvs.goal_xy, zson.goal_xy)

@@ -6,6 +6,7 @@ the action semantics (0.25 m forward, 30 deg turns).
 """
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,12 +65,16 @@ def _actions(a):
 
 def test_reset_observations_and_episode(world, start):
     s = start
-    assert s.obs["rgb"].shape == (N, SIZE, SIZE, 3) and s.obs["rgb"].dtype == jnp.uint8
-    assert s.obs["depth"].shape == (N, SIZE, SIZE, 1) and s.obs["depth"].dtype == jnp.float32
+    chex.assert_shape(s.obs["rgb"], (N, SIZE, SIZE, 3))
+    chex.assert_type(s.obs["rgb"], jnp.uint8)
+    chex.assert_shape(s.obs["depth"], (N, SIZE, SIZE, 1))
+    chex.assert_type(s.obs["depth"], jnp.float32)
     depth = np.asarray(s.obs["depth"])
     assert np.all(np.isfinite(depth)) and depth.min() > 0 and depth.max() <= CameraConfig.max_depth
-    assert s.obs["goal"].shape == (N, DIM) and s.obs["goal"].dtype == jnp.float32
-    assert s.agent_xy.shape == (N, 2) and s.agent_yaw.shape == (N,) and s.camera_pitch.shape == (N,)
+    chex.assert_shape(s.obs["goal"], (N, DIM))
+    chex.assert_type(s.obs["goal"], jnp.float32)
+    chex.assert_shape(s.agent_xy, (N, 2))
+    chex.assert_shape([s.agent_yaw, s.camera_pitch], (N,))
     assert np.all(np.asarray(s.done) == 0) and np.all(np.asarray(s.info["steps"]) == 0)
     np.testing.assert_array_equal(s.camera_pitch, 0.0)
     # The goal is the sampled view of the table; padding views are never drawn.
@@ -152,7 +157,8 @@ def test_pointgoal_is_the_goal_in_the_agent_frame(world, start):
     s = start
     for action in (None, TURN_LEFT, MOVE_FORWARD):
         s = s if action is None else world["step"](s, _actions(action))
-        assert s.obs["pointgoal"].shape == (N, 3) and s.obs["pointgoal"].dtype == jnp.float32
+        chex.assert_shape(s.obs["pointgoal"], (N, 3))
+        chex.assert_type(s.obs["pointgoal"], jnp.float32)
         np.testing.assert_allclose(s.obs["pointgoal"], _numpy_pointgoal(s), atol=1e-5)
     d = np.asarray(start.episode.goal_xy) - np.asarray(start.agent_xy)
     facing = start.replace(agent_yaw=jnp.asarray(np.arctan2(d[:, 1], d[:, 0]), jnp.float32))
@@ -246,10 +252,12 @@ def test_goal_rgb_flag_and_brax_wrapper_shapes(world):
     env = world["env"]
     with_goal = NavEnv(env.houses, env.source, task=TASK, camera=env.camera, goal_rgb=True)
     s = jax.eval_shape(with_goal.reset, jax.random.key(0))
-    assert s.obs["goal_rgb"].shape == (SIZE, SIZE, 3) and s.obs["goal_rgb"].dtype == jnp.uint8
+    chex.assert_shape(s.obs["goal_rgb"], (SIZE, SIZE, 3))
+    chex.assert_type(s.obs["goal_rgb"], jnp.uint8)
     assert {k: v.shape for k, v in s.obs.items()} == with_goal.observation_size
     batched = jax.eval_shape(VmapWrapper(env, batch_size=N).reset, jax.random.key(0))
-    assert batched.obs["rgb"].shape == (N, SIZE, SIZE, 3) and batched.done.shape == (N,)
+    chex.assert_shape(batched.obs["rgb"], (N, SIZE, SIZE, 3))
+    chex.assert_shape(batched.done, (N,))
     assert env.action_size == 6
 
 

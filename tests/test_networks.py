@@ -1,6 +1,7 @@
 """NavAgent (all four kinds), ResNet presets, Sobel, recurrent resets and observation augmentation."""
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -107,7 +108,7 @@ def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
     if pointgoal == "aux":
         # The head reads the core output: the last GRU layer's h_t after step t.
         head, pred = params["params"]["pointgoal_head"], sown["intermediates"]["pointgoal"][0]
-        assert pred.shape == (T, B, 3)
+        chex.assert_shape(pred, (T, B, 3))
         h = agent.initial_carry(B)
         for t in range(T):
             h = agent.apply(params, jax.tree.map(lambda a: a[t:t + 1], obs), h)[0]
@@ -124,10 +125,10 @@ def test_spm_and_core_shapes_follow_config():
     obs = make_obs(cfg, jax.random.key(4), t=1)
     params = jax.eval_shape(agent.init, jax.random.key(0), obs, agent.initial_carry(B))["params"]
     spm = params["spm"]
-    assert spm["Dense_0"]["kernel"].shape == (2 * D, 32)
-    assert spm["Dense_2"]["kernel"].shape == (24, 10)
+    chex.assert_shape(spm["Dense_0"]["kernel"], (2 * D, 32))
+    chex.assert_shape(spm["Dense_2"]["kernel"], (24, 10))
     assert set(params["core"]) == {"layer0", "layer1", "layer2"}
-    assert params["prev_action"]["embedding"].shape == (networks.N_ACTIONS + 1, 8)
+    chex.assert_shape(params["prev_action"]["embedding"], (networks.N_ACTIONS + 1, 8))
 
 
 @pytest.mark.parametrize("arch,dim", [("resnet9", 8 * 8), ("resnet18", 8 * 8), ("resnet50", 4 * 8 * 8)])
@@ -135,7 +136,7 @@ def test_resnet_presets(arch, dim):
     net = networks.RESNETS[arch](width=8, groups=4)
     x = jax.ShapeDtypeStruct((2, 32, 32, 3), jnp.float32)
     params = jax.eval_shape(net.init, jax.random.key(1), x)  # shapes only: no compilation
-    assert jax.eval_shape(net.apply, params, x).shape == (2, 1, 1, dim)  # the last stage's map (32 px / 32)
+    chex.assert_shape(jax.eval_shape(net.apply, params, x), (2, 1, 1, dim))  # the last stage's map (32 px / 32)
     n_conv = sum(1 for leaf in jax.tree.leaves(params) if leaf.ndim == 4)
     # stem + 2 (3 for bottlenecks) per block + a projection where width or stride changes
     assert n_conv == {"resnet9": 1 + 8 + 3, "resnet18": 1 + 16 + 3, "resnet50": 1 + 48 + 4}[arch]
@@ -149,7 +150,7 @@ def test_spatial_encoder_keeps_the_map(size):
     for pool in networks.ENCODER_POOLS:
         enc = networks.ObservationEncoder("resnet9", 8, 4, size, 128, pool)
         params = jax.eval_shape(enc.init, jax.random.key(0), x)["params"]
-        assert jax.eval_shape(enc.apply, {"params": params}, x).shape == (2, 128)
+        chex.assert_shape(jax.eval_shape(enc.apply, {"params": params}, x), (2, 128))
         dense = [k for k in params if k.startswith("Dense")]
         fan_in = params[dense[0]]["kernel"].shape[0]
         if pool == "gap":
@@ -242,7 +243,8 @@ def test_augment_uses_one_key_per_frame():
     frames = jax.random.uniform(jax.random.key(0), (2, 3, 8, 8, 3))
     keys = jax.random.split(jax.random.key(1), (2, 3))
     out = augment.augment(keys, frames)
-    assert out.shape == frames.shape and float(out.min()) >= 0.0 and float(out.max()) <= 1.0
+    chex.assert_equal_shape([out, frames])
+    assert float(out.min()) >= 0.0 and float(out.max()) <= 1.0
     single = augment.augment(keys[1, 2][None], frames[1, 2][None])[0]
     np.testing.assert_allclose(out[1, 2], single, atol=1e-6)
     np.testing.assert_array_equal(augment.augment(keys, frames, jitter=0.0, pad=0), frames)

@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -97,7 +98,7 @@ def test_optimizer_matches_torch_adam_with_weight_decay_and_clipping():
 def test_minibatches_are_whole_env_sequences_balanced_over_shards(num_shards):
     n, m = 16, 2
     idx = np.asarray(ppo.minibatch_indices(jax.random.key(0), n, m, num_shards))
-    assert idx.shape == (m, n // m)
+    chex.assert_shape(idx, (m, n // m))
     assert sorted(idx.ravel().tolist()) == list(range(n))
     block = n // num_shards
     for row in idx:  # each minibatch takes the same number of envs from every device's block

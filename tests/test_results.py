@@ -1,6 +1,7 @@
 """psljax.results: the two-way bootstrap over seeds and episodes, and reading eval reports."""
 import json
 
+import chex
 import numpy as np
 import pytest
 
@@ -52,7 +53,8 @@ def test_read_runs_and_table(tmp_path, capsys):
                  + [ep("random", 0, i, 0.0, "bed") for i in range(4)])
     write_report(b, [ep("psl", 0, i, 1.0, "bed" if i < 2 else "sofa") for i in range(4)])
     data = results.read_episodes([str(a), str(b)], "objectnav-sei")
-    assert data["success"].shape == (3, 4) and data["success"].mean() == pytest.approx(100 * 8 / 12)
+    chex.assert_shape(data["success"], (3, 4))
+    assert data["success"].mean() == pytest.approx(100 * 8 / 12)
     out = results.main([str(a), str(b), "--task", "objectnav-sei"])
     assert "| all (3 seed rows) | 4 | 66.7" in out and "| bed | 2 |" in out and "| sofa | 2 |" in out
     assert "0.0 (0.0-0.0)" in results.table(results.read_episodes([str(a)], "objectnav-sei", "random"))

@@ -1,6 +1,7 @@
 """ZSON / PSL ImageNav rewards against hand-computed values and a rotation-matrix reference."""
 import math
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -139,7 +140,7 @@ def test_vmappable_and_bad_type():
     d = np.linspace(0.2, 3.0, n).astype(np.float32)
     total, terms = jax.vmap(lambda s, x: rewards.imagenav_reward(TASK, s, x, x + 0.1, 0.1, 0.2))(
         np.ones(n, bool), d)
-    assert total.shape == (n,) and all(v.shape == (n,) for v in terms.values())
+    chex.assert_shape([total, *terms.values()], (n,))
     np.testing.assert_allclose(terms["success"], np.where(d < 1.0, 5.0, 0.0))
     with pytest.raises(ValueError, match="reward_type"):
         rewards.angle_to_goal("exact", 0.0, 0.0, 0.0)

@@ -3,6 +3,7 @@ of every primitive for reachability, a separating-axis test for overlaps, hand-w
 import collections
 import json
 
+import chex
 import numpy as np
 import pytest
 import scipy.ndimage
@@ -477,7 +478,8 @@ def test_pack_and_stack(houses):
     s = houses["two"]
     n = len(s.primitives)
     packed = S.pack_scene(s, max_primitives=n + 7)
-    assert packed.kind.shape == (n + 7,) and packed.pos.shape == (n + 7, 3) and packed.size.shape == (n + 7, 3)
+    chex.assert_shape(packed.kind, (n + 7,))
+    chex.assert_shape([packed.pos, packed.size], (n + 7, 3))
     assert (packed.kind[n:] == -1).all() and (packed.kind[:n] >= 0).all() and int(packed.num_primitives) == n
     for i in (0, n // 2, n - 1):
         p = s.primitives[i]
@@ -485,12 +487,14 @@ def test_pack_and_stack(houses):
         np.testing.assert_allclose(packed.pos[i], p.pos, atol=1e-6)
         assert packed.object_id[i] == p.object_id
     assert (packed.object_id[:len(s.structure)] == S.STRUCTURE).all()
-    assert packed.room_rect.shape == (S.MAX_ROOMS, 4) and (packed.room_rect[len(s.rooms):] == 0).all()
+    chex.assert_shape(packed.room_rect, (S.MAX_ROOMS, 4))
+    assert (packed.room_rect[len(s.rooms):] == 0).all()
     np.testing.assert_allclose(packed.room_rect[1], s.rooms[1].rect)
     group = [houses[0], houses[1], houses["eight"]]
     stacked = S.stack_scenes(group)
     budget = max(len(h.primitives) for h in group)
-    assert stacked.kind.shape == (3, budget) and stacked.color.shape == (3, budget, 3)
+    chex.assert_shape(stacked.kind, (3, budget))
+    chex.assert_shape(stacked.color, (3, budget, 3))
     assert stacked.num_primitives.tolist() == [len(h.primitives) for h in group]
     assert (stacked.kind[0, len(group[0].primitives):] == -1).all()
     with pytest.raises(ValueError, match="max_primitives"):

@@ -1,6 +1,7 @@
 """Support bank: label-free dedup vs a sequential NumPy loop, Eq. 3 vs NumPy, files and errors."""
 import doctest
 
+import chex
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -36,7 +37,7 @@ def test_dedup_matches_sequential_loop(capacity, chunk, dtype):
     bank = sb.build_support_bank(x, threshold=0.8, capacity=capacity, dtype=dtype, chunk_size=chunk)
     got = bank.members.astype(np.float64)
     assert 5 < len(joined) < 700 and (capacity > len(joined) or len(joined) == capacity)
-    assert got.shape == want.shape
+    chex.assert_equal_shape([got, want])
     np.testing.assert_allclose(got, want, atol=1e-6 if dtype == np.float32 else 1e-3)
     assert int(bank.mask.sum()) == int(bank.count) == len(joined)
     assert not np.any(np.asarray(bank.embeddings[len(joined):], np.float32))
@@ -67,7 +68,7 @@ def test_bad_candidates_rejected():
     bank = sb.empty_bank(10, 4)
     with pytest.raises(ValueError, match="non-finite"):
         sb.add_to_bank(bank, np.array([[1.0, 0, 0, 0], [np.nan, 0, 0, 0]]))
-    with pytest.raises(ValueError, match=r"\(N, 4\)"):
+    with pytest.raises(AssertionError, match=r"add_to_bank: candidates must be \(N, 4\)"):
         sb.add_to_bank(bank, np.ones((3, 5)))
     with pytest.raises(ValueError, match="all-zero"):
         sb.add_to_bank(bank, np.zeros((1, 4)))
@@ -94,7 +95,7 @@ def test_semantic_expansion_matches_numpy(chunk):
     q = rng.normal(size=(2, 3, 16))
     got = sb.semantic_expansion(jnp.asarray(q, jnp.float32), jnp.asarray(bank, jnp.float32), 10.0,
                                 jnp.asarray(mask), chunk_size=chunk)
-    assert got.shape == (2, 3, 16)
+    chex.assert_shape(got, (2, 3, 16))
     np.testing.assert_allclose(got, numpy_expansion(q, bank, 10.0, mask), rtol=1e-4, atol=1e-5)
 
 
@@ -132,7 +133,7 @@ def test_nearest_neighbour_and_retrieve_goal():
     z = np.asarray(sb.retrieve_goal(bank, q, 30.0, chunk_size=16))
     want = numpy_expansion(q, mem, 30.0, np.ones(len(mem), bool))
     np.testing.assert_allclose(z, want / np.linalg.norm(want, axis=1, keepdims=True), atol=1e-5)
-    with pytest.raises(ValueError, match="query dim 5"):
+    with pytest.raises(AssertionError, match=r"retrieve_goal: query must be \(\.\.\., 8\)"):
         sb.retrieve_goal(bank, np.ones((2, 5)), 100.0)
     with pytest.raises(ValueError, match="non-finite"):
         sb.retrieve_goal(bank, np.full((8,), np.inf), 100.0)
@@ -146,7 +147,7 @@ def test_file_round_trip_and_checks(tmp_path):
     sb.save_support_bank(bank, path)
     back = sb.load_support_bank(path, clip_id="RN50/random")
     assert back.capacity == 300 and back.threshold == bank.threshold and back.clip_id == "RN50/random"
-    assert back.embeddings.dtype == jnp.float16
+    chex.assert_type(back.embeddings, jnp.float16)
     np.testing.assert_array_equal(back.embeddings, bank.embeddings)
     np.testing.assert_array_equal(back.mask, bank.mask)
 

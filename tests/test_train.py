@@ -40,9 +40,9 @@ def test_resume_continues_exactly(tmp_path, cache_dir):
     config = get_config()
     config.total_steps = 2 * per_update
     training.train(config, str(tmp_path / "split"), cache_dir=cache_dir, progress=False)
-    args, overrides = train.parse_args(["--resume", str(tmp_path / "split"), f"--config.total_steps={4 * per_update}",
-                                        "--no-progress", f"--cache-dir={cache_dir}"])
-    cfg, run_dir = train.resolve_config(args, overrides)
+    cfg, run_dir = train.resolve_config(*train.parse_args(["--resume", str(tmp_path / "split"),
+                                                           f"--config.total_steps={4 * per_update}",
+                                                           "--no-progress", f"--cache-dir={cache_dir}"]))
     resumed, last = training.train(cfg, run_dir, resume=True, cache_dir=cache_dir, progress=False)
 
     assert int(resumed.learner.update_step) == int(straight.learner.update_step) == 4
@@ -115,19 +115,21 @@ def test_training_beats_a_random_policy(tmp_path, cache_dir):
 
 
 def test_cli_overrides_and_variants():
-    args, overrides = train.parse_args(["--config=configs/psl.py:spm_gvs", "--config.ppo.num_envs=512",
-                                        "--config.store.pitches_deg=(0, 30)", "--config.augment.enabled=false",
-                                        "--config.clip.pretrained=None"])
-    config, run_dir = train.resolve_config(args, overrides)
+    config, run_dir = train.resolve_config(*train.parse_args([
+        "--config", "configs/psl.py:spm_gvs", "--config.ppo.num_envs=512", "--config.store.pitches_deg=(0, 30)",
+        "--config.augment.enabled=false", "--config.ppo.lr=3e-4", "--config.clip.pretrained="]))
     assert config.ppo.num_envs == 512 and config.store.pitches_deg == (0, 30) and config.augment.enabled is False
-    assert config.clip.pretrained is None  # random weights, as bench_train's --random-clip
+    assert config.ppo.lr == 3e-4 and isinstance(config.ppo.lr, float)
+    assert config.clip.pretrained == ""  # the model's own weights (random for RN50), as bench_train's --random-clip
+    tiny, _ = train.resolve_config(*train.parse_args(["--config=configs/tiny.py", "--config.clip.pretrained=openai"]))
+    assert tiny.clip.pretrained == "openai"  # a recipe's None stays a str field the command line can set
     with pytest.raises(AttributeError, match="locked"):  # a typo in code cannot add a key after the CLI
         config.ppo.num_env = 3
     assert config.name == "psl-spm_gvs" and config.agent.kind == "psl" and config.env.reward_type == "zson"
     assert os.path.basename(run_dir).startswith("psl-spm_gvs-")
     with pytest.raises(ValueError, match="unknown config key 'ppo.num_env'; did you mean 'ppo.num_envs'"):
         train.resolve_config(*train.parse_args(["--config.ppo.num_env=3"]))
-    with pytest.raises(ValueError, match="ppo.lr=fast: not a float literal"):
+    with pytest.raises(ValueError, match="--config.ppo.lr=fast: could not convert string to float"):
         train.resolve_config(*train.parse_args(["--config.ppo.lr=fast"]))
     with pytest.raises(ValueError, match="unknown ablation row 'nope'"):
         train.resolve_config(*train.parse_args(["--config=configs/psl.py:nope"]))

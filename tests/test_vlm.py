@@ -4,6 +4,7 @@ import json
 import os
 import shutil
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,8 +42,9 @@ def test_shipped_bundle_has_the_clip_interface(shipped):
     frames = jax.random.uniform(jax.random.key(0), (2, 64, 64, 3))
     z = encode_image(shipped, shipped.params["image"], frames)
     t = encode_text(shipped, shipped.params["text"], jnp.asarray(tokenize(["a chair", "a red sofa"], shipped)))
-    assert z.shape == t.shape == (2, shipped.embed_dim) and bool(jnp.all(jnp.isfinite(z)))
-    assert tokenize("a chair", shipped).shape == (1, shipped.context_length)
+    chex.assert_shape([z, t], (2, shipped.embed_dim))
+    assert bool(jnp.all(jnp.isfinite(z)))
+    chex.assert_shape(tokenize("a chair", shipped), (1, shipped.context_length))
 
 
 def test_shipped_model_recognises_categories_in_held_out_houses(shipped, held_out):
@@ -117,7 +119,7 @@ def test_pretrain_smoke_writes_a_loadable_checkpoint(tmp_path):
     clip = load_clip("psljax/world-small", out)
     assert clip.model_id == f"psljax/world-small/file-{vmodel.sha256(out)[:12]}" and clip.embed_dim == 32
     tokens = jnp.asarray(tokenize(["a bed"], clip))
-    assert encode_text(clip, clip.params["text"], tokens).shape == (1, 32)
+    chex.assert_shape(encode_text(clip, clip.params["text"], tokens), (1, 32))
 
 
 def test_pretrain_rejects_bad_sizes_before_rendering():

@@ -119,11 +119,12 @@ def _resolve_weights(name: str, config: dict, pretrained: Union[str, None], seed
 def load_clip(name: str, pretrained: Union[str, None] = None, *, seed: int = 0, dtype=jnp.float32) -> CLIPBundle:
     """Load open_clip model `name` (e.g. 'RN50', 'ViT-B-32') as Flax towers.
 
-    pretrained: None -> random weights from torch.manual_seed(seed) (the same in torch and Flax);
+    pretrained: None or "" -> random weights from torch.manual_seed(seed) (the same in torch and Flax);
     an open_clip tag ('openai', ...; the tag's quick_gelu setting is applied, as OpenAI weights need
     QuickGELU); or a checkpoint file path. dtype: activation dtype (params stay float32).
     Names registered with `register_clip_loader` are served by their loader.
     """
+    pretrained = pretrained or None
     if name in CLIP_LOADERS:
         return CLIP_LOADERS[name](pretrained=pretrained, seed=seed, dtype=dtype)
     import open_clip
