@@ -417,6 +417,23 @@ def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal
     return Prepared(task, goal_mode, path, eps, scenes, data, cats, settings)
 
 
+def shuffle_goals(prep: Prepared, seed: int = 0) -> Prepared:
+    """The goal-blind control: each episode's goal embedding (and goal image) swapped for another
+    episode's goal in the same house, by a random cyclic shift among that house's episodes; starts,
+    goals and success are the episode's own. An agent that uses its goal scores lower on it; one
+    that does not scores the same. A house with one episode keeps its goal."""
+    rng = np.random.default_rng(seed)
+    houses = np.array([ep["scene_id"] for ep in prep.episodes])
+    perm = np.arange(len(houses))
+    for house in np.unique(houses):
+        idx = np.flatnonzero(houses == house)
+        if len(idx) > 1:
+            perm[idx] = np.roll(idx, int(rng.integers(1, len(idx))))
+    src = prep.dataset.source
+    rgb = None if src.goal_rgb is None else src.goal_rgb[perm]
+    return prep._replace(dataset=prep.dataset.replace(source=src.replace(goal=src.goal[perm], goal_rgb=rgb)))
+
+
 # ----------------------------------------------------------------------------------------------
 # A run's evaluation report.
 

@@ -144,7 +144,18 @@ ENCODER_POOLS = ("gap", "spatial")
 #   aux     a linear head on the core output predicts it, trained with ppo.aux_coef * MSE (a
 #           departure, after the auxiliary tasks of Ye et al. 2020); the policy never reads it.
 POINTGOALS = ("none", "oracle", "aux")
+# Scale of the frozen CLIP embeddings where the agent reads them:
+#   raw  as the paper: z_S the raw image embedding (world-small: norm about 13, per-dimension RMS
+#        0.8), z_G L2-normalised (RMS 1/sqrt(D), 0.06 for D = 256), so z_G reaches the SPM about
+#        13 times weaker than z_S;
+#   rms  a departure: each rescaled to unit RMS per dimension, z sqrt(D) / |z| (`rms_normalize`).
+EMBED_NORMS = ("raw", "rms")
 SPATIAL_FEATURES = 2048   # habitat-baselines ResNetEncoder: the compressed map holds about 2048 values
+
+
+def rms_normalize(z, eps: float = 1e-6):
+    """z (..., D) -> z sqrt(D) / |z|: the direction of z at unit RMS per dimension."""
+    return z * jnp.sqrt(z.shape[-1]) / (jnp.linalg.norm(z, axis=-1, keepdims=True) + eps)
 
 
 class ObservationEncoder(nn.Module):
@@ -238,6 +249,7 @@ class NetworkConfig:
     spm_product: bool = False       # departure: SPM also reads z_S * z_G (a linear layer can then sum it to the cosine)
     encoder_film: bool = False      # departure: z_O = enc(rgb | z_G), FiLM on z_G after each ResNet stage
     pointgoal: str = "none"         # POINTGOALS
+    embed_norm: str = "raw"         # EMBED_NORMS: scale of z_S and z_G where the agent reads them
     action_embed: int = 32
     core: str = "lstm"
     core_hidden: int = 512
@@ -250,6 +262,7 @@ class NetworkConfig:
             ("encoder", self.encoder in RESNETS, f"one of {tuple(RESNETS)}"),
             ("encoder_pool", self.encoder_pool in ENCODER_POOLS, f"one of {ENCODER_POOLS}"),
             ("pointgoal", self.pointgoal in POINTGOALS, f"one of {POINTGOALS}"),
+            ("embed_norm", self.embed_norm in EMBED_NORMS, f"one of {EMBED_NORMS}"),
             ("core", self.core in ("lstm", "gru"), "'lstm' or 'gru'"),
             ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
             ("encoder_film", not self.encoder_film or self.kind in ("psl", "zson"),
@@ -308,17 +321,18 @@ class NavAgent(nn.Module):
         first = obs["first"]
         t, b = first.shape
         flat = lambda x: x.reshape((t * b,) + x.shape[2:])  # noqa: E731
-        goal = flat(obs["goal"]) if "goal" in c.inputs else None
+        scale = rms_normalize if c.embed_norm == "rms" else lambda z: z  # noqa: E731
+        goal = scale(flat(obs["goal"])) if "goal" in c.inputs else None
+        z_s = scale(flat(obs["z_s"])) if "z_s" in c.inputs else None
         cond = goal if c.encoder_film else None  # what the learnable encoder is conditioned on
         if c.kind == "psl":
-            z_s = flat(obs["z_s"])
             spm_in = [z_s, goal, z_s * goal] if c.spm_product else [z_s, goal]
             z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate(spm_in, -1))
             feats = [z_sp, self._encoder("encoder")(flat(obs["rgb"]), cond)]
         elif c.kind == "zson":
             feats = [self._encoder("encoder")(flat(obs["rgb"]), cond), goal]
         elif c.kind == "semantic_only":
-            feats = [flat(obs["z_s"]), goal]
+            feats = [z_s, goal]
         else:
             feats = [self._encoder("encoder")(sobel(flat(obs["rgb"]))),
                      self._encoder("goal_encoder")(sobel(flat(obs["goal_rgb"])))]

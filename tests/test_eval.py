@@ -195,6 +195,22 @@ def test_summaries_in_percent_over_seeds_and_categories():
 
 
 # ------------------------------------------------------------------ end to end through the run
+def test_shuffled_goals_come_from_other_episodes_of_the_same_house(objectnav):
+    """The goal-blind control: every episode reads the goal of another episode in its house (a
+    derangement: no episode keeps its own), and keeps its own start, goal points and success radius."""
+    blind = ev.shuffle_goals(objectnav, seed=3)
+    goal, src = np.asarray(blind.dataset.source.goal), objectnav.dataset.source
+    rows = {tuple(g): i for i, g in enumerate(np.asarray(src.goal))}
+    assert len(rows) == len(objectnav.episodes)  # the 4 episodes have distinct goal embeddings
+    for i, g in enumerate(goal):
+        j = rows[tuple(g)]
+        assert j != i and objectnav.episodes[j]["scene_id"] == objectnav.episodes[i]["scene_id"]
+    assert sorted(rows[tuple(g)] for g in goal) == list(range(len(goal)))
+    for a, b in zip(jax.tree.leaves(blind.dataset.source.episodes), jax.tree.leaves(src.episodes)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(blind.dataset.source.success_radius, src.success_radius)
+
+
 @pytest.mark.parametrize("task,goal_mode", [("objectnav", "sei"), ("objectnav", "text"), ("objectnav", "nearest"),
                                             ("instancenav_text", "sei"), ("instancenav_image", None),
                                             ("imagenav", None)])

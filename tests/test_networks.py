@@ -201,6 +201,27 @@ def test_film_encoder_conditions_every_stage_on_the_goal():
         networks.NetworkConfig(kind="semantic_only", encoder_film=True)
 
 
+@pytest.mark.parametrize("kind", ["psl", "semantic_only", "zson"])
+def test_rms_embed_norm_rescales_the_clip_embeddings(kind):
+    """agent.embed_norm = 'rms': the agent reads z sqrt(D) / |z| for z_S and z_G (NumPy), i.e. the
+    'raw' agent with the same parameters fed those inputs; the scale of z_S then no longer matters."""
+    cfg = networks.NetworkConfig(kind=kind, core="gru", **SMALL)
+    obs = make_obs(cfg, jax.random.key(6))
+    raw, rms = networks.NavAgent(cfg), networks.NavAgent(dataclasses.replace(cfg, embed_norm="rms"))
+    params = networks.init_params(raw, jax.random.key(0), obs, raw.initial_carry(B))
+    rescaled = {k: (v * np.sqrt(D) / np.linalg.norm(v, axis=-1, keepdims=True) if k in ("z_s", "goal") else v)
+                for k, v in obs.items()}
+    want = raw.apply(params, rescaled, raw.initial_carry(B))[1]
+    got = rms.apply(params, obs, rms.initial_carry(B))[1]
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(raw.apply(params, obs, raw.initial_carry(B))[1], got, atol=1e-4)
+    if "z_s" in obs:
+        np.testing.assert_allclose(rms.apply(params, dict(obs, z_s=obs["z_s"] * 13.0), rms.initial_carry(B))[1], got,
+                                   rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="agent.embed_norm"):
+        networks.NetworkConfig(embed_norm="l2")
+
+
 def test_sobel_matches_scipy():
     rgb = np.random.default_rng(0).uniform(size=(2, 9, 11, 3)).astype(np.float32)
     gray = rgb.mean(-1)
