@@ -211,6 +211,37 @@ def test_shuffled_goals_come_from_other_episodes_of_the_same_house(objectnav):
     np.testing.assert_array_equal(blind.dataset.source.success_radius, src.success_radius)
 
 
+def test_scan_and_go_follows_its_script(agent):
+    """scripts/scan_and_go.py: 12 left turns while it scores each heading by cos(CLIP(frame), goal),
+    then left turns to the best heading (NumPy argmax over the same frames), F forwards, STOP."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("scan_and_go", os.path.join(os.path.dirname(__file__), "..",
+                                                                               "scripts", "scan_and_go.py"))
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    from envs.physics import TURN_LEFT
+    from psljax.clip import encode_image
+    clip, forward, size = agent.clip, 3, int(agent.config.env.image_size)
+    policy = script.scan_and_go(clip, forward)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (40, 2, size, size, 3), dtype=np.uint8)
+    goal = rng.normal(size=(2, clip.embed_dim)).astype(np.float32)
+    carry, actions = policy.init_carry(2), []
+    for t in range(len(frames)):
+        a, carry, _ = policy.act(clip.params["image"], {"rgb": jnp.asarray(frames[t]), "goal": jnp.asarray(goal)},
+                                 carry, jax.random.split(jax.random.key(t), 2))
+        actions.append(np.asarray(a))
+    actions, ks = np.stack(actions, 1), []
+    for b in range(2):
+        z = np.asarray(encode_image(clip, clip.params["image"], jnp.asarray(frames[:12, b], jnp.float32) / 255.0))
+        cos = (z / np.linalg.norm(z, axis=1, keepdims=True)) @ (goal[b] / np.linalg.norm(goal[b]))
+        k = int(np.argmax(cos))
+        want = [TURN_LEFT] * (12 + k) + [MOVE_FORWARD] * forward + [STOP] * (40 - 12 - k - forward)
+        assert actions[b].tolist() == want, (b, k)
+        ks.append(k)
+    assert ks[0] != ks[1] and max(ks) > 0  # the frames pick different headings: the argmax is exercised
+
+
 @pytest.mark.parametrize("task,goal_mode", [("objectnav", "sei"), ("objectnav", "text"), ("objectnav", "nearest"),
                                             ("instancenav_text", "sei"), ("instancenav_image", None),
                                             ("imagenav", None)])
