@@ -2,7 +2,7 @@
 machine-readable record docs/perf/<date>-<device>.json that issue 10 fixes:
 {"device", "date", "figures": [{"what", "size", "value", "unit", "peer", "peer_value"}]}.
 
-  python scripts/perf_json.py SWEEP_OUT_DIR [--date 2026-12-15] [--out docs/perf]
+  python scripts/perf_json.py SWEEP_OUT_DIR [--date 2026-12-15] [--tag session7] [--out docs/perf]
 """
 from __future__ import annotations
 
@@ -37,9 +37,11 @@ def figures(folder: str) -> tuple[str, list[dict]]:
     env = _load(folder, "env.json")
     if env:
         device = device or env.get("device")
+        names = {"(a) motion + collision": "motion_collision", "(a) step without render": "step_no_render",
+                 "(b) render rgb-d": "env_render_rgbd", "(c) full step_batch": "step_batch"}
         for r in env["rows"]:
-            if r["what"].startswith("(c) full step_batch"):
-                fig("step_batch", r["size"], r["steps_per_s"], "frames/s")
+            if r["what"] in names:
+                fig(names[r["what"]], r["size"], r["steps_per_s"], "frames/s" if r["size"] else "env-steps/s")
     clip = _load(folder, "clip.json")
     if clip:
         rows = {(r["model"], r["impl"]): r["images_per_s"] for r in clip["rows"]}
@@ -67,10 +69,15 @@ def main(argv=None) -> str:
     p.add_argument("folder")
     p.add_argument("--date", default=datetime.date.today().isoformat())
     p.add_argument("--out", default="docs/perf")
+    p.add_argument("--tag", default="", help="inserted after the date, for a second sweep on one day")
     args = p.parse_args(argv)
     device, figs = figures(args.folder)
     os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, f"{args.date}-{device.replace(' ', '_')}.json")
+    device = device.removeprefix("gpu:")  # envs.bench names the platform too
+    stem = "-".join(x for x in (args.date, args.tag, device.replace(" ", "_")) if x)
+    path = os.path.join(args.out, f"{stem}.json")
+    if os.path.exists(path):
+        raise SystemExit(f"{path} exists: pick another --tag rather than overwrite an earlier sweep")
     with open(path, "w") as f:
         json.dump({"device": device, "date": args.date, "figures": figs}, f, indent=1)
     print(f"wrote {path}: {len(figs)} figures")
