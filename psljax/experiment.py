@@ -19,31 +19,8 @@ from envs.config import AgentConfig, CameraConfig, TaskConfig
 from envs.scene import generate_house
 import psljax.vlm  # noqa: F401  (registers the offline default VLM 'psljax/world-small' with load_clip)
 from psljax import goal_store as gs
-from psljax.clip import CLIP_LOADERS, bundle_from_torch, encode_image, load_clip, register_clip_loader
+from psljax.clip import encode_image, load_clip
 from psljax.config_check import parse_houses, validate
-
-# A miniature random-weight CLIP (2-layer ViT image tower at 32 px, 32-d), for CPU recipes and
-# tests: no download, builds in a second. Its embeddings are random image features: they tell
-# views apart (enough for ImageNav's view matching; a random ResNet tower's do not, its attention
-# pool output hardly depends on the image) but carry no semantics.
-TINY_CLIP_CONFIG = {"embed_dim": 32, "vision_cfg": {"layers": 2, "width": 64, "patch_size": 8, "head_width": 32,
-                                                    "image_size": 32},
-                    "text_cfg": {"context_length": 16, "width": 32, "heads": 2, "layers": 1}}
-
-
-def _tiny_clip(pretrained=None, seed: int = 0, dtype=jnp.float32):
-    import open_clip
-    import torch
-
-    if pretrained is not None:
-        raise ValueError(f"clip.pretrained = {pretrained!r}: the 'tiny-vit' CLIP has random weights only (None)")
-    torch.manual_seed(seed)
-    model = open_clip.CLIP(**TINY_CLIP_CONFIG).eval()
-    return bundle_from_torch(model, TINY_CLIP_CONFIG, f"tiny-vit/random-seed{seed}", tokenizer_name="RN50", dtype=dtype)
-
-
-if "tiny-vit" not in CLIP_LOADERS:
-    register_clip_loader("tiny-vit", _tiny_clip)
 
 
 class Experiment(NamedTuple):

@@ -41,6 +41,8 @@ from envs.config import GOAL_VIEW_HFOV_DEG, AgentConfig
 from envs.physics import wrap_angle
 from envs.scene import GOAL_CATEGORIES
 from psljax import categorical
+from psljax.clip import encode_image, l2_normalize
+from psljax.text_queries import clip_text_encoder, object_text_query
 
 NUM_YAWS = 12                         # 30 deg apart
 PRR_PITCHES_DEG = (0.0, -30.0, 30.0)  # pitch 0 plus the perspective-relaxation circles
@@ -81,12 +83,6 @@ def check_temperature(temperature, where: str) -> None:
 def clip_temperature(clip) -> float:
     """tau of Eq. 1 for a CLIPBundle: its logit scale exp(log_scale) (100 for OpenAI CLIP)."""
     return float(np.exp(np.asarray(clip.params["logit_scale"])))
-
-
-def l2_normalize(x, eps: float = 1e-12) -> jax.Array:
-    """x / max(||x||, eps) along the last axis, float32: psljax's one L2 normalisation."""
-    x = jnp.asarray(x, jnp.float32)
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
 
 
 def select_views(entropy: jax.Array, k: int) -> jax.Array:
@@ -323,7 +319,6 @@ def make_view_embedder(clip, settings: StoreSettings) -> Callable:
     """fn(packed (1, ...) stacked scene, position (B, 3), yaw (B,), pitch (B,)) -> (B, D) float32
     CLIP image embeddings of the views rendered at the store's size and HFOV (`envs.render`)."""
     from envs import render
-    from psljax.clip import encode_image
 
     if clip.model_id != settings.clip_id:
         raise ValueError(f"store settings name CLIP model {settings.clip_id!r}, but {clip.model_id!r} was given")
@@ -397,8 +392,6 @@ def build_store(house_seeds: Sequence[int], clip, settings: StoreSettings, out: 
     """
     from tqdm import tqdm
 
-    from psljax.text_queries import clip_text_encoder, object_text_query
-
     if make_scene is None:
         from envs.scene import generate_house as make_scene
     if text_emb is None:
@@ -450,8 +443,6 @@ def pilot_shares(view_emb, class_emb) -> np.ndarray:
 def pilot_shares_of_stores(stores: Sequence[GoalViewStore], clip) -> tuple[tuple[str, ...], list[np.ndarray]]:
     """Fig. II: (classes: the stores' categories plus "wall", "room"; per store the share (K,) of
     its goal views given to each class by zero-shot classification with `clip`'s text tower)."""
-    from psljax.text_queries import clip_text_encoder, object_text_query
-
     for store in stores:
         if store.settings.clip_id != clip.model_id:
             raise ValueError(f"a store was made with CLIP model {store.settings.clip_id!r}, "
@@ -476,7 +467,7 @@ def pilot_report(stores: Sequence[GoalViewStore], clip) -> str:
 
 
 def _load_clip_arg(args):
-    from psljax import experiment  # noqa: F401  (registers the offline CLIPs 'psljax/world-small' and 'tiny-vit')
+    import psljax.vlm  # noqa: F401  (registers the offline VLM 'psljax/world-small'; psljax.clip has 'tiny-vit')
     from psljax.clip import load_clip
     return load_clip(args.clip, args.pretrained or None, seed=args.clip_seed)
 

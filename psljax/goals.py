@@ -13,7 +13,7 @@ from envs import episodes as episodes_lib
 from envs import render
 from envs.cli import cli
 from envs.scene import Scene, stack_scenes
-from psljax.goal_store import l2_normalize
+from psljax.clip import l2_normalize
 from psljax.policy import RunPolicy
 from psljax.tasks import TASKS
 

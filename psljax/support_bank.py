@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.timing import timed
-from psljax.goal_store import check_temperature, l2_normalize, load_checked_npz, save_checked_npz
+from psljax.clip import l2_normalize
+from psljax.goal_store import check_temperature, load_checked_npz, save_checked_npz
 
 PAPER_THRESHOLD = 0.8        # lambda of Sec. 4.4
 DEFAULT_CAPACITY = 100_000   # about the 0.1M vectors the paper ends with (best in its Fig. VI)

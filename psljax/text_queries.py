@@ -26,7 +26,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from envs.scene import COLOR_NAMES, MATERIALS, OBJECT_CATEGORIES, ROOM_TYPES, SIZES
-from psljax.goal_store import l2_normalize
+from psljax.clip import l2_normalize
 
 DEFAULT_OBJECT_TEMPLATE = "{object}"  # the bare category name, as ZSON and PSL embed it
 EncodeText = Callable[[Sequence[str]], np.ndarray]  # list of n strings -> (n, D) text embeddings

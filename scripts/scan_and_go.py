@@ -23,8 +23,7 @@ def scan_and_go(clip, forward: int):
     import jax.numpy as jnp
 
     from envs.physics import MOVE_FORWARD, STOP, TURN_LEFT
-    from psljax.clip import encode_image
-    from psljax.goal_store import l2_normalize
+    from psljax.clip import encode_image, l2_normalize
     from psljax.policy import Policy, to_float
 
     def init(b):

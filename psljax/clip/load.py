@@ -185,6 +185,12 @@ def _image_module(clip) -> nn.Module:
     return module
 
 
+def l2_normalize(x, eps: float = 1e-12) -> jax.Array:
+    """x / max(||x||, eps) along the last axis, float32: psljax's one L2 normalisation."""
+    x = jnp.asarray(x, jnp.float32)
+    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
+
+
 def encode_image(clip: Union[CLIPBundle, nn.Module], params, images: jax.Array) -> jax.Array:
     """Frames (B, H, W, 3) in [0, 1], any square size -> image embeddings (B, D) float32, NOT L2-normalised.
 
