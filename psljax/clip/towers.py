@@ -127,23 +127,28 @@ class AttentionPool2d(nn.Module):
         return nn.Dense(self.output_dim, dtype=self.dtype, name="c_proj")(pooled)
 
 
-class ModifiedResNet(nn.Module):
+class _ImageInput(nn.Module):
+    """What an image tower expects as input, read by `psljax.clip.preprocess` through
+    `encode_image`: square frames of `image_size`, normalised by `mean` and `std`, resized with
+    `interpolation`."""
+
+    image_size: int = 224
+    mean: Sequence[float] = (0.48145466, 0.4578275, 0.40821073)
+    std: Sequence[float] = (0.26862954, 0.26130258, 0.27577711)
+    interpolation: str = "bicubic"
+    dtype: jnp.dtype = jnp.float32
+
+
+class ModifiedResNet(_ImageInput, kw_only=True):
     """open_clip's ModifiedResNet (CLIP RN50/RN101/RN50x4...): 3-conv stem, bottleneck stages,
     attention pooling. x: (B, S, S, 3) normalised, S = image_size -> (B, output_dim).
-
-    `image_size`, `mean`, `std`, `interpolation` describe the input this tower expects; they are
-    read by `psljax.clip.preprocess` through `encode_image`.
+    Keyword-only fields: `_ImageInput`'s and these.
     """
 
     layers: Sequence[int]
     output_dim: int
     heads: int
-    image_size: int = 224
     width: int = 64
-    mean: Sequence[float] = (0.48145466, 0.4578275, 0.40821073)
-    std: Sequence[float] = (0.26862954, 0.26130258, 0.27577711)
-    interpolation: str = "bicubic"
-    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x):
@@ -159,9 +164,10 @@ class ModifiedResNet(nn.Module):
         return AttentionPool2d(self.heads, self.output_dim, self.dtype, name="attnpool")(x)
 
 
-class VisionTransformer(nn.Module):
+class VisionTransformer(_ImageInput, kw_only=True):
     """open_clip's VisionTransformer: patch conv, class token, positional embedding, ln_pre,
-    resblocks, ln_post, pooling ('tok' or 'avg'), projection. x: (B, S, S, 3) -> (B, output_dim)."""
+    resblocks, ln_post, pooling ('tok' or 'avg'), projection. x: (B, S, S, 3) -> (B, output_dim).
+    Keyword-only fields: `_ImageInput`'s and these."""
 
     patch_size: int
     width: int
@@ -169,17 +175,12 @@ class VisionTransformer(nn.Module):
     heads: int
     mlp_width: int
     output_dim: int
-    image_size: int = 224
     act: str = "gelu"
     ln_eps: float = 1e-5
     layer_scale: bool = False
     ln_pre: bool = True
     pool_type: str = "tok"
     final_ln_after_pool: bool = False
-    mean: Sequence[float] = (0.48145466, 0.4578275, 0.40821073)
-    std: Sequence[float] = (0.26862954, 0.26130258, 0.27577711)
-    interpolation: str = "bicubic"
-    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x):
@@ -204,31 +205,25 @@ class VisionTransformer(nn.Module):
         return pooled @ proj.astype(pooled.dtype)
 
 
-class TextTransformer(nn.Module):
+class TextTransformer(_AttentionFields, kw_only=True):
     """open_clip's CLIP text tower: token + positional embedding, (causal) resblocks, ln_final,
     pooling, projection. tokens: (B, L) int, L <= context_length -> (B, output_dim).
 
     Pooling `pool_type`: 'argmax' (the EOT token has the largest id), 'eos' (first `eos_id`),
     'first', 'last'. `proj` is 'param' (x @ W), 'linear' (with bias) or 'none'.
     With the causal mask, a token sequence cut after its EOT token gives the same embedding as the
-    full padded one, so L may be shorter than context_length.
+    full padded one, so L may be shorter than context_length. Keyword-only fields: those of
+    `_AttentionFields` (width, heads, mlp_width, act, ln_eps, layer_scale, causal, dtype) and these.
     """
 
     vocab_size: int
     context_length: int
-    width: int
     layers: int
-    heads: int
-    mlp_width: int
     output_dim: int
-    act: str = "gelu"
-    ln_eps: float = 1e-5
-    layer_scale: bool = False
     causal: bool = True
     pool_type: str = "argmax"
     eos_id: int = 2
     proj: str = "param"
-    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, tokens):
