@@ -27,6 +27,7 @@ def base_config() -> ConfigDict:
         spm_product=False,                 # departure: SPM also reads z_S * z_G
         encoder_film=False,                # departure: the learnable encoder is FiLM-conditioned on z_G
         embed_norm="raw",                  # raw (paper) | rms (departure): networks.EMBED_NORMS
+        goal_cosine=False,                 # departure: the core also reads cos(z_S, z_G)
         pointgoal="none",                  # none | oracle (diagnostic) | aux (departure): networks.POINTGOALS
         spm_hidden=(1024,), spm_out=1024,  # SPM output 1024: best of {256, 1024, 2048} (paper ablation)
         action_embed=32, core="lstm", core_hidden=512, core_layers=2,

@@ -71,7 +71,8 @@ SCHEMA: dict[str, Rule] = {
                                         "action_embed", "core_hidden", "core_layers")},
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
     "agent.dtype": TEXT, "agent.encoder_pool": TEXT, "agent.spm_product": BOOL,
-    "agent.encoder_film": BOOL, "agent.pointgoal": TEXT, "agent.embed_norm": TEXT,  # their values: networks.NetworkConfig
+    "agent.encoder_film": BOOL, "agent.goal_cosine": BOOL,
+    "agent.pointgoal": TEXT, "agent.embed_norm": TEXT,  # their values: networks.NetworkConfig
     "clip.name": Rule("a non-empty string", lambda v: isinstance(v, str) and v != ""),
     "clip.pretrained": Rule("a string or None", lambda v: v is None or isinstance(v, str)),
     "clip.seed": integer(0), "clip.dtype": one_of("float32", "bfloat16", "float16"),

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.physics import NUM_ACTIONS
+from psljax.clip import l2_normalize
 
 N_ACTIONS = NUM_ACTIONS  # the env's action set (envs.physics): STOP, FORWARD, LEFT, RIGHT, UP, DOWN
 AGENT_KINDS = ("psl", "zson", "semantic_only", "layout_only")
@@ -250,6 +251,7 @@ class NetworkConfig:
     encoder_film: bool = False      # departure: z_O = enc(rgb | z_G), FiLM on z_G after each ResNet stage
     pointgoal: str = "none"         # POINTGOALS
     embed_norm: str = "raw"         # EMBED_NORMS: scale of z_S and z_G where the agent reads them
+    goal_cosine: bool = False       # departure: the core also reads cos(z_S, z_G) (psl, semantic_only)
     action_embed: int = 32
     core: str = "lstm"
     core_hidden: int = 512
@@ -267,6 +269,8 @@ class NetworkConfig:
             ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
             ("encoder_film", not self.encoder_film or self.kind in ("psl", "zson"),
              "false for kind 'semantic_only' or 'layout_only' (no goal-conditioned encoder)"),
+            ("goal_cosine", not self.goal_cosine or self.kind in ("psl", "semantic_only"),
+             "false for kind 'zson' or 'layout_only' (no z_S)"),
             ("encoder_width", self.encoder_width % self.encoder_groups == 0,
              f"a multiple of encoder_groups={self.encoder_groups}"),
         ]
@@ -336,6 +340,8 @@ class NavAgent(nn.Module):
         else:
             feats = [self._encoder("encoder")(sobel(flat(obs["rgb"]))),
                      self._encoder("goal_encoder")(sobel(flat(obs["goal_rgb"])))]
+        if c.goal_cosine:  # the frozen VLM's view-matching cue (std about 0.3 over one house's goal views)
+            feats.append(jnp.sum(l2_normalize(z_s) * l2_normalize(goal), -1, keepdims=True))
         if c.pointgoal == "oracle":
             feats.append(flat(obs["pointgoal"]))
         prev = jnp.where(first, N_ACTIONS, obs["prev_action"])

@@ -222,6 +222,36 @@ def test_rms_embed_norm_rescales_the_clip_embeddings(kind):
         networks.NetworkConfig(embed_norm="l2")
 
 
+def test_goal_cosine_feeds_the_core_the_cosine_of_z_s_and_z_g():
+    """agent.goal_cosine: with the SPM zeroed, z_S reaches the logits only through cos(z_S, z_G): a
+    z_S of another length or another direction at the same cosine to z_G (built in NumPy) gives the
+    same logits, another cosine other logits; without the option z_S does not reach them at all.
+    Kinds without z_S refuse it."""
+    rng = np.random.default_rng(0)
+    z, g = rng.normal(size=(T, B, D)), rng.normal(size=(T, B, D))
+    gh = g / np.linalg.norm(g, axis=-1, keepdims=True)
+    ortho = rng.normal(size=(T, B, D))
+    ortho -= np.sum(ortho * gh, -1, keepdims=True) * gh          # a direction orthogonal to z_G
+    ortho /= np.linalg.norm(ortho, axis=-1, keepdims=True)
+    zh = z / np.linalg.norm(z, axis=-1, keepdims=True)
+    cos = np.sum(zh * gh, -1, keepdims=True)
+    same = 2.5 * (cos * gh + np.sqrt(1 - cos ** 2) * ortho)      # same cosine, other direction and length
+    other = 0.3 * gh + np.sqrt(1 - 0.3 ** 2) * ortho             # cosine 0.3
+    for goal_cosine in (True, False):
+        cfg = networks.NetworkConfig(kind="psl", core="gru", goal_cosine=goal_cosine, **SMALL)
+        agent = networks.NavAgent(cfg)
+        obs = dict(make_obs(cfg, jax.random.key(7)), z_s=jnp.asarray(z, jnp.float32), goal=jnp.asarray(g, jnp.float32))
+        params = networks.init_params(agent, jax.random.key(0), obs, agent.initial_carry(B))
+        params["params"]["spm"] = jax.tree.map(jnp.zeros_like, params["params"]["spm"])
+        logits = jax.jit(lambda zs: agent.apply(params, dict(obs, z_s=jnp.asarray(zs, jnp.float32)),
+                                                agent.initial_carry(B))[1])
+        base = logits(z)
+        np.testing.assert_allclose(logits(same), base, atol=1e-5)
+        assert np.allclose(logits(other), base, atol=1e-5) != goal_cosine
+    with pytest.raises(ValueError, match="agent.goal_cosine"):
+        networks.NetworkConfig(kind="zson", goal_cosine=True)
+
+
 def test_sobel_matches_scipy():
     rgb = np.random.default_rng(0).uniform(size=(2, 9, 11, 3)).astype(np.float32)
     gray = rgb.mean(-1)
