@@ -469,7 +469,7 @@ def pilot_report(stores: Sequence[GoalViewStore], clip) -> str:
 def _load_clip_arg(args):
     import psljax.vlm  # noqa: F401  (registers the offline VLM 'psljax/world-small'; psljax.clip has 'tiny-vit')
     from psljax.clip import load_clip
-    return load_clip(args.clip, args.pretrained or None, seed=args.clip_seed)
+    return load_clip(args.clip, args.pretrained, seed=args.clip_seed)  # '' is the model's own weights
 
 
 @cli

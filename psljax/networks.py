@@ -154,9 +154,9 @@ EMBED_NORMS = ("raw", "rms")
 SPATIAL_FEATURES = 2048   # habitat-baselines ResNetEncoder: the compressed map holds about 2048 values
 
 
-def rms_normalize(z, eps: float = 1e-6):
+def rms_normalize(z):
     """z (..., D) -> z sqrt(D) / |z|: the direction of z at unit RMS per dimension."""
-    return z * jnp.sqrt(z.shape[-1]) / (jnp.linalg.norm(z, axis=-1, keepdims=True) + eps)
+    return l2_normalize(z) * jnp.sqrt(z.shape[-1])
 
 
 class ObservationEncoder(nn.Module):
