@@ -242,6 +242,46 @@ def test_scan_and_go_follows_its_script(agent):
     assert ks[0] != ks[1] and max(ks) > 0  # the frames pick different headings: the argmax is exercised
 
 
+def test_scan_and_climb_follows_its_script(agent):
+    """scripts/scan_and_go.py --climb, against a cycle-by-cycle reference: scan 12 headings (left
+    turns), NumPy argmax of cos(CLIP(frame), goal) over the scan's frames, turn back the shorter way,
+    F forwards, and STOP right after the first scan whose best cosine is not above the last one's."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("scan_and_go", os.path.join(os.path.dirname(__file__), "..",
+                                                                               "scripts", "scan_and_go.py"))
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    from envs.physics import TURN_LEFT, TURN_RIGHT
+    from psljax.clip import encode_image
+    clip, forward, size, n, steps = agent.clip, 2, int(agent.config.env.image_size), 4, 90
+    policy = script.scan_and_climb(clip, forward)
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 256, (steps, n, size, size, 3), dtype=np.uint8)
+    goal = rng.normal(size=(n, clip.embed_dim)).astype(np.float32)
+    carry, actions = policy.init_carry(n), []
+    for t in range(steps):
+        a, carry, _ = policy.act(clip.params["image"], {"rgb": jnp.asarray(frames[t]), "goal": jnp.asarray(goal)},
+                                 carry, jax.random.split(jax.random.key(t), n))
+        actions.append(np.asarray(a))
+    actions, stopped = np.stack(actions, 1), []
+    for b in range(n):
+        z = np.asarray(encode_image(clip, clip.params["image"], jnp.asarray(frames[:, b], jnp.float32) / 255.0))
+        cos = (z / np.linalg.norm(z, axis=1, keepdims=True)) @ (goal[b] / np.linalg.norm(goal[b]))
+        want, prev, scans = [], -np.inf, 0
+        while len(want) + 12 < steps:
+            scan = cos[len(want):len(want) + 12]
+            want, scans = want + [TURN_LEFT] * 12, scans + 1
+            if scan.max() <= prev:
+                want.append(STOP)
+                break
+            k, prev = int(np.argmax(scan)), scan.max()
+            want += ([TURN_LEFT] * k if k <= 6 else [TURN_RIGHT] * (12 - k)) + [MOVE_FORWARD] * forward
+        m = min(len(want), steps)
+        assert actions[b, :m].tolist() == want[:m], b
+        stopped.append(scans if want[-1] == STOP else None)
+    assert 2 in stopped and len(set(stopped)) > 1, stopped  # envs STOP after different numbers of scans
+
+
 @pytest.mark.parametrize("task,goal_mode", [("objectnav", "sei"), ("objectnav", "text"), ("objectnav", "nearest"),
                                             ("instancenav_text", "sei"), ("instancenav_image", None),
                                             ("imagenav", None)])
