@@ -21,7 +21,7 @@ from conftest import damage_checkpoint
 from envs import episodes, geodesic, physics, render
 from envs.config import TaskConfig
 from envs.physics import MOVE_FORWARD, STOP
-from envs.scene import generate_house, house_seeds
+from envs.scene import generate_house, house_seeds, stack_scenes
 from psljax import checkpoint, experiment, goals, networks, sweep
 from psljax import evaluate as ev
 from psljax import policy as policy_lib
@@ -280,6 +280,51 @@ def test_scan_and_climb_follows_its_script(agent):
         assert actions[b, :m].tolist() == want[:m], b
         stopped.append(scans if want[-1] == STOP else None)
     assert 2 in stopped and len(set(stopped)) > 1, stopped  # envs STOP after different numbers of scans
+
+
+def test_gvs_goals_picks_the_lowest_entropy_view(run_dir, data_dir, tmp_path):
+    """scripts/gvs_goals.py: each ImageNav goal becomes the candidate view (the run's store grid
+    around the house's base yaws) of lowest Eq. 1 entropy, found here by rendering every candidate
+    alone and a NumPy softmax entropy; starts and goal points stay the episode's own."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("gvs_goals", os.path.join(os.path.dirname(__file__), "..",
+                                                                             "scripts", "gvs_goals.py"))
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    from psljax import goal_store as gs
+    from psljax.clip import encode_image
+    from psljax.text_queries import clip_text_encoder, object_text_query
+    src, out = str(data_dir / "imagenav" / "val.json.gz"), str(tmp_path / "gvs" / "val.json.gz")
+    script.main(["--episodes", src, "--out", out, run_dir])
+    old, new = episodes.load_episodes(src), episodes.load_episodes(out)
+    assert os.path.exists(tmp_path / "gvs" / "scenes")
+    config = policy_lib.run_config(run_dir)
+    clip = experiment.load_vlm(config)
+    settings = experiment.store_settings(config, clip)
+    q = np.asarray(object_text_query(clip_text_encoder(clip), settings.categories, settings.template))
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    scene = episodes.dataset_scenes(src, old)[0]
+    assert {ep["scene_id"] for ep in old} == {scene.seed}
+    offsets, pitches = gs.view_grid(settings.num_yaws, settings.pitches_deg)
+    base = gs.base_yaws(scene.seed, len(old))
+    packed = jax.tree.map(jnp.asarray, stack_scenes([scene], -(-len(scene.primitives) // 64) * 64))
+    for i, (a, b) in enumerate(zip(old, new)):
+        assert a["start_position"] == b["start_position"] and a["goals"][0]["position"] == b["goals"][0]["position"]
+        entropy = []
+        for off, pitch in zip(offsets, pitches):
+            pos = jnp.asarray([[*a["goals"][0]["position"][:2], settings.camera_height]], jnp.float32)
+            rgb, _ = render.render_batch(packed, jnp.zeros((1,), jnp.int32), pos, jnp.asarray([base[i] + off]),
+                                         jnp.asarray([pitch]), height=settings.image_size, width=settings.image_size,
+                                         hfov_deg=settings.hfov_deg)
+            v = np.asarray(encode_image(clip, clip.params["image"], rgb))[0]
+            logits = settings.temperature * (q @ (v / np.linalg.norm(v)))
+            p = np.exp(logits - logits.max())
+            p /= p.sum()
+            entropy.append(-(p * np.log(p)).sum())
+        k = int(np.argmin(entropy))
+        g = b["goals"][0]
+        assert np.isclose(np.cos(g["yaw"] - base[i] - offsets[k]), 1.0, atol=1e-5) and np.isclose(g["pitch"], pitches[k])
+        assert g["hfov_deg"] == settings.hfov_deg and np.isclose(np.cos(episodes.quaternion_yaw(g["rotation"]) - g["yaw"]), 1)
 
 
 @pytest.mark.parametrize("task,goal_mode", [("objectnav", "sei"), ("objectnav", "text"), ("objectnav", "nearest"),
