@@ -211,14 +211,20 @@ def test_shuffled_goals_come_from_other_episodes_of_the_same_house(objectnav):
     np.testing.assert_array_equal(blind.dataset.source.success_radius, src.success_radius)
 
 
+def load_script(name: str):
+    """The module of scripts/<name>.py (the scripts folder is not a package)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, os.path.join(os.path.dirname(__file__), "..", "scripts",
+                                                                     f"{name}.py"))
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return script
+
+
 def test_scan_and_go_follows_its_script(agent):
     """scripts/scan_and_go.py: 12 left turns while it scores each heading by cos(CLIP(frame), goal),
     then left turns to the best heading (NumPy argmax over the same frames), F forwards, STOP."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("scan_and_go", os.path.join(os.path.dirname(__file__), "..",
-                                                                               "scripts", "scan_and_go.py"))
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("scan_and_go")
     from envs.physics import TURN_LEFT
     from psljax.clip import encode_image
     clip, forward, size = agent.clip, 3, int(agent.config.env.image_size)
@@ -246,11 +252,7 @@ def test_scan_and_climb_follows_its_script(agent):
     """scripts/scan_and_go.py --climb, against a cycle-by-cycle reference: scan 12 headings (left
     turns), NumPy argmax of cos(CLIP(frame), goal) over the scan's frames, turn back the shorter way,
     F forwards, and STOP right after the first scan whose best cosine is not above the last one's."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("scan_and_go", os.path.join(os.path.dirname(__file__), "..",
-                                                                               "scripts", "scan_and_go.py"))
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("scan_and_go")
     from envs.physics import TURN_LEFT, TURN_RIGHT
     from psljax.clip import encode_image
     clip, forward, size, n, steps = agent.clip, 2, int(agent.config.env.image_size), 4, 90
@@ -286,11 +288,7 @@ def test_gvs_goals_picks_the_lowest_entropy_view(run_dir, data_dir, tmp_path):
     """scripts/gvs_goals.py: each ImageNav goal becomes the candidate view (the run's store grid
     around the house's base yaws) of lowest Eq. 1 entropy, found here by rendering every candidate
     alone and a NumPy softmax entropy; starts and goal points stay the episode's own."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("gvs_goals", os.path.join(os.path.dirname(__file__), "..",
-                                                                             "scripts", "gvs_goals.py"))
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("gvs_goals")
     from psljax import goal_store as gs
     from psljax.clip import encode_image
     from psljax.text_queries import clip_text_encoder, object_text_query
