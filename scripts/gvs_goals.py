@@ -24,8 +24,8 @@ from envs.cli import cli  # noqa: E402
 
 def gvs_goal_views(config, clip, scenes, episodes):
     """([(yaw, pitch) radians of the lowest-entropy candidate view at each episode's goal point],
-    [(its Eq. 1 entropy, the entropy of the episode's own goal view)], store settings), in episode
-    order; scenes: the episodes' houses (`envs.episodes.dataset_scenes`)."""
+    [(its Eq. 1 entropy, the entropy of the episode's own goal view at the store's HFOV)], store
+    settings), in episode order; scenes: the episodes' houses (`envs.episodes.dataset_scenes`)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
