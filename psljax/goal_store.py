@@ -340,12 +340,18 @@ def base_yaws(house_seed: int, num_goals: int) -> np.ndarray:
 PRIMITIVE_BUCKET = 64  # houses are padded to a multiple of this many primitives for rendering
 
 
+def pack_house(scene):
+    """One house stacked for `envs.render` (S = 1) on device, padded to a multiple of
+    PRIMITIVE_BUCKET primitives: few shapes, few compiles."""
+    from envs.scene import stack_scenes
+    budget = -(-len(scene.primitives) // PRIMITIVE_BUCKET) * PRIMITIVE_BUCKET
+    return jax.tree.map(jnp.asarray, stack_scenes([scene], budget))
+
+
 def build_house_store(scene, goal_xy, embed: Callable, text_emb, settings: StoreSettings,
                       batch_size: int = 64) -> GoalViewStore:
     """The store of one house (S = 1): every candidate view at every goal of goal_xy (G, 2) m,
     embedded by `embed` (`make_view_embedder`) in fixed batches, then `keep_goal_views`."""
-    from envs.scene import stack_scenes
-
     goal_xy = np.asarray(goal_xy, np.float32).reshape(-1, 2)
     g = len(goal_xy)
     offsets, pitches = settings.candidate_views()
@@ -355,8 +361,7 @@ def build_house_store(scene, goal_xy, embed: Callable, text_emb, settings: Store
                                np.full(yaw.shape + (1,), settings.camera_height, np.float32)], -1)
     flat_pos, flat_yaw, flat_pitch = position.reshape(-1, 3), yaw.reshape(-1), pitch.reshape(-1)
     n = len(flat_yaw)
-    budget = -(-len(scene.primitives) // PRIMITIVE_BUCKET) * PRIMITIVE_BUCKET  # few shapes: few compiles
-    packed = jax.tree.map(jnp.asarray, stack_scenes([scene], budget))
+    packed = pack_house(scene)
     chunks = []
     for start in range(0, n, batch_size):
         sel = np.minimum(np.arange(start, start + batch_size), n - 1)  # pad the last batch: one compile

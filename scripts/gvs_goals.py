@@ -26,11 +26,9 @@ def gvs_goal_views(config, clip, scenes, episodes):
     """([(yaw, pitch) radians of the lowest-entropy candidate view at each episode's goal point],
     [(its Eq. 1 entropy, the entropy of the episode's own goal view at the store's HFOV)], store
     settings), in episode order; scenes: the episodes' houses (`envs.episodes.dataset_scenes`)."""
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from envs.scene import stack_scenes
     from psljax import experiment
     from psljax import goal_store as gs
     from psljax.text_queries import clip_text_encoder, object_text_query
@@ -44,8 +42,7 @@ def gvs_goal_views(config, clip, scenes, episodes):
         goals = [episodes[i]["goals"][0] for i in idx]
         xy = np.array([g["position"][:2] for g in goals], np.float32)
         store = gs.build_house_store(by_seed[seed], xy, embed, text_emb, settings)
-        scene = stack_scenes([by_seed[seed]], -(-len(by_seed[seed].primitives) // gs.PRIMITIVE_BUCKET) * gs.PRIMITIVE_BUCKET)
-        own = gs.view_entropy(embed(jax.tree.map(jnp.asarray, scene),
+        own = gs.view_entropy(embed(gs.pack_house(by_seed[seed]),
                                     jnp.asarray([[*g["position"][:2], g["camera_height"]] for g in goals], jnp.float32),
                                     jnp.asarray([g["yaw"] for g in goals], jnp.float32),
                                     jnp.asarray([g["pitch"] for g in goals], jnp.float32)), text_emb, settings.temperature)

@@ -21,7 +21,7 @@ from conftest import damage_checkpoint
 from envs import episodes, geodesic, physics, render
 from envs.config import TaskConfig
 from envs.physics import MOVE_FORWARD, STOP
-from envs.scene import generate_house, house_seeds, stack_scenes
+from envs.scene import generate_house, house_seeds
 from psljax import checkpoint, experiment, goals, networks, sweep
 from psljax import evaluate as ev
 from psljax import policy as policy_lib
@@ -305,7 +305,7 @@ def test_gvs_goals_picks_the_lowest_entropy_view(run_dir, data_dir, tmp_path):
     assert {ep["scene_id"] for ep in old} == {scene.seed}
     offsets, pitches = gs.view_grid(settings.num_yaws, settings.pitches_deg)
     base = gs.base_yaws(scene.seed, len(old))
-    packed = jax.tree.map(jnp.asarray, stack_scenes([scene], -(-len(scene.primitives) // 64) * 64))
+    packed = gs.pack_house(scene)
     for i, (a, b) in enumerate(zip(old, new)):
         assert a["start_position"] == b["start_position"] and a["goals"][0]["position"] == b["goals"][0]["position"]
         entropy = []
