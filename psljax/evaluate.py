@@ -38,6 +38,7 @@ from envs.physics import MOVE_FORWARD, NUM_ACTIONS, STOP
 from envs.scene import Scene
 from psljax import goals
 from psljax import policy as policy_lib
+from psljax import support_bank as sb
 from psljax.policy import Policy, RunPolicy
 from psljax.tasks import GOAL_MODES, TASK_NOTES, TASKS, check_task, success_distance  # noqa: F401  (eval.py's names)
 
@@ -544,6 +545,7 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
                    for row in _episode_rows(m, seed, prep, np.arange(prep.dataset.num_episodes), r.metrics)]
     report = {"task": task, "goal_mode": goal_mode, "split": split, "run": run_dir, "checkpoint": step,
               "support_bank": support_bank,
+              "support_bank_members": int(sb.load_support_bank(support_bank).count) if support_bank else None,
               "env_steps": run.env_steps, "episodes_file": prep.episodes_path,
               "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
               "deterministic": deterministic, "max_steps": prep.settings.max_steps,

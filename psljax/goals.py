@@ -54,22 +54,27 @@ def support_bank(run: RunPolicy, cache_dir: str = ".cache", path: str | None = N
 
 
 def bank_variant(run: RunPolicy, *, size: int | None = None, seed: int = 0, threshold: float = 1.0,
-                 instances: str | None = None, cache_dir: str = ".cache"):
+                 instances: str | None = None, store: str | None = None, cache_dir: str = ".cache"):
     """The support banks of the paper's bank ablations, as a SupportBank:
-    - Supp. Fig. VI: `size` goal views drawn at random (seed) from the run's goal-view store, offered
-      through lambda = `threshold` (1.0: no filter; only exact repeats are dropped);
+    - Supp. Fig. VI: `size` goal views drawn at random (seed) from the run's goal-view store, or from
+      the store file `store` (made with the run's CLIP; for banks larger than the run's own store),
+      offered through lambda = `threshold` (1.0: no filter; only exact repeats are dropped);
     - Table 5's IIN support set: the goal images of the InstanceNav-image dataset `instances`
       (rendered at their goal cameras, embedded like image goals), through lambda = `threshold`."""
     from psljax import experiment
+    from psljax import goal_store
     from psljax import support_bank as sb
+    if instances and store:
+        raise ValueError("give --instances or --store as the bank's source, not both")
     if instances:
         eps = episodes_lib.load_episodes(instances)
         scenes = episodes_lib.dataset_scenes(instances, eps)
         emb = goal_embeddings(run, "instancenav_image", "image", eps, scenes,
                               episodes_lib.build_eval_episodes(eps, scenes), cache_dir)
     else:
-        store = experiment.world(run.config, cache_dir, run.clip)[-1]
-        emb = np.asarray(store.embeddings, np.float32).reshape(-1, store.embeddings.shape[-1])
+        views = (goal_store.load_goal_store(store, clip_id=run.clip.model_id) if store
+                 else experiment.world(run.config, cache_dir, run.clip)[-1])
+        emb = np.asarray(views.embeddings, np.float32).reshape(-1, views.embeddings.shape[-1])
     if size is not None:
         if not 0 < size <= len(emb):
             raise ValueError(f"--size {size}: the source holds {len(emb)} embeddings")
@@ -124,7 +129,9 @@ def main(argv=None):
     b = sub.add_parser("bank", help="write a support bank file for eval.py --support-bank")
     b.add_argument("--run", required=True, help="run folder (its CLIP, and its goal-view store for --size)")
     b.add_argument("--size", type=int, default=None, help="embeddings drawn at random (from the run's store, "
-                   "or from --instances)")
+                   "from --store, or from --instances)")
+    b.add_argument("--store", default=None, help="goal-view store .npz to draw from instead of the run's "
+                   "(made with the run's CLIP)")
     b.add_argument("--seed", type=int, default=0, help="seed of the random draw")
     b.add_argument("--instances", default=None, help="InstanceNav-image dataset whose goal images form the bank")
     b.add_argument("--threshold", type=float, default=1.0, help="lambda; 1.0 keeps all but exact repeats, "
@@ -132,10 +139,11 @@ def main(argv=None):
     b.add_argument("--cache-dir", default=".cache")
     b.add_argument("--out", required=True, help="bank .npz to write")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    if args.size is None and args.instances is None:
-        p.error("give --size (a random subset of the run's goal views), --instances (an IIN bank), or both")
+    if args.size is None and args.instances is None and args.store is None:
+        p.error("give --size (a random subset of the run's goal views), --store (another store's views), "
+                "--instances (an IIN bank), or --size with either")
     bank = bank_variant(load_policy(args.run), size=args.size, seed=args.seed, threshold=args.threshold,
-                        instances=args.instances, cache_dir=args.cache_dir)
+                        instances=args.instances, store=args.store, cache_dir=args.cache_dir)
     sb.save_support_bank(bank, args.out)
     print(f"{args.out}: {int(bank.count)} members (lambda {args.threshold})")
     return args.out

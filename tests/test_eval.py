@@ -415,6 +415,28 @@ def test_bank_variants_and_sei_over_a_bank_file(agent, run_dir, data_dir, object
     np.testing.assert_allclose(got, numpy_sei(query, members.astype(np.float64), temperature)[1], atol=2e-4)
 
 
+def test_bank_from_another_store(agent, run_dir, tmp_path):
+    """`goals bank --store FILE` draws from that store's views (Supp. Fig. VI banks larger than the
+    run's own store); a store of another CLIP model, or --store beside --instances, is refused."""
+    import dataclasses
+
+    from psljax import goal_store as gs
+    store = experiment.world(agent.config, ".cache", agent.clip)[-1]
+    path = str(tmp_path / "store.npz")
+    gs.save_goal_store(store, path)
+    views = np.asarray(store.embeddings, np.float32).reshape(-1, store.embeddings.shape[-1])
+    out = str(tmp_path / "bank.npz")
+    goals.main(["bank", "--run", run_dir, "--store", path, "--size", "3", "--seed", "1", "--out", out])
+    members = sb.load_support_bank(out, clip_id=agent.clip.model_id).members.astype(np.float32)
+    np.testing.assert_allclose(members, views[np.random.default_rng(1).permutation(len(views))[:3]], atol=2e-3)
+    other = str(tmp_path / "other.npz")
+    gs.save_goal_store(dataclasses.replace(store, settings=dataclasses.replace(store.settings, clip_id="other")), other)
+    with pytest.raises(ValueError, match="other"):
+        goals.bank_variant(agent, store=other, size=3)
+    with pytest.raises(ValueError, match="not both"):
+        goals.bank_variant(agent, store=path, instances=path)
+
+
 def test_videos_and_sweep_files_are_valid(run_dir, data_dir):
     episodes_path = str(data_dir / "objectnav" / "val.json.gz")
     report = ev.evaluate_run(run_dir, "objectnav", episodes_path=episodes_path, max_steps=MAX_STEPS, videos=2,

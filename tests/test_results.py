@@ -88,6 +88,9 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     rows = paper_report.banks(runs).splitlines()
     assert rows[2].startswith("| the run's own") and rows[2].endswith("| not run | not run |")
     assert rows[3].startswith("| random1k | - | not run | not run | 75.0 (")  # one seed: its bootstrap is over episodes
+    big = tmp_path / "psl-s1" / "eval" / "objectnav-sei-bank-big.json"  # a bank too large to ship: its report's count
+    big.write_text(json.dumps({"episodes": [ep("psl", 0, i, 1.0, "bed") for i in range(4)], "support_bank_members": 7}))
+    assert paper_report.banks(runs).splitlines()[3].startswith("| big | 7 | not run | not run | 100.0 (")
 
 
 def test_paper_report_verdicts_follow_the_paired_interval():
