@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The device tool copies the whole working tree plus the carried paths, 64 MiB in all. With the
+# navigator's goal-view store (17 MB) and the slim wheels (17 MB) that leaves too little room for
+# the committed evidence (docs/learning/runs, pretrained/*/eval: about 27 MB), which no GPU command
+# reads. `park` moves those folders to .parked/ (ignored) before a run call; `unpark` puts them
+# back after it. git status shows them deleted while parked.
+# Usage: bash scripts/device_park.sh park|unpark
+set -eu
+cd "$(dirname "$0")/.."
+PATHS="docs/learning/runs $(ls -d pretrained/*/eval 2>/dev/null || true)"
+case ${1:-} in
+  park) for p in $PATHS; do [ -e "$p" ] || continue; mkdir -p ".parked/$(dirname "$p")"; mv "$p" ".parked/$p"; done ;;
+  unpark) [ -d .parked ] || exit 0
+          (cd .parked && find . -mindepth 1 -maxdepth 3 -type d \( -path ./docs/learning/runs -o -path './pretrained/*/eval' \)) |
+            while read -r p; do mv ".parked/$p" "$p"; done
+          find .parked -depth -type d -empty -delete ;;
+  *) echo "usage: $0 park|unpark" >&2; exit 2 ;;
+esac
+git ls-files -z | xargs -0 du -cb 2>/dev/null | tail -1 | sed 's/total/bytes of tracked files present/'
