@@ -12,7 +12,9 @@ case ${1:-} in
   park) for p in $PATHS; do [ -e "$p" ] || continue; mkdir -p ".parked/$(dirname "$p")"; mv "$p" ".parked/$p"; done ;;
   unpark) [ -d .parked ] || exit 0
           (cd .parked && find . -mindepth 1 -maxdepth 3 -type d \( -path ./docs/learning/runs -o -path './pretrained/*/eval' \)) |
-            while read -r p; do mv ".parked/$p" "$p"; done
+            while read -r p; do
+              if [ -e "$p" ]; then echo "$p exists: left .parked/$p where it is" >&2; else mv ".parked/$p" "$p"; fi
+            done
           find .parked -depth -type d -empty -delete ;;
   *) echo "usage: $0 park|unpark" >&2; exit 2 ;;
 esac
