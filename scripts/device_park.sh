@@ -7,15 +7,15 @@
 # Usage: bash scripts/device_park.sh park|unpark
 set -eu
 cd "$(dirname "$0")/.."
-PATHS="docs/learning/runs $(ls -d pretrained/*/eval 2>/dev/null || true)"
+evidence() {  # evidence ROOT: the evidence folders under ROOT, as paths relative to it
+  (cd "$1" 2>/dev/null && ls -d docs/learning/runs pretrained/*/eval 2>/dev/null) || true
+}
 case ${1:-} in
-  park) for p in $PATHS; do [ -e "$p" ] || continue; mkdir -p ".parked/$(dirname "$p")"; mv "$p" ".parked/$p"; done ;;
-  unpark) [ -d .parked ] || exit 0
-          (cd .parked && find . -mindepth 1 -maxdepth 3 -type d \( -path ./docs/learning/runs -o -path './pretrained/*/eval' \)) |
-            while read -r p; do
-              if [ -e "$p" ]; then echo "$p exists: left .parked/$p where it is" >&2; else mv ".parked/$p" "$p"; fi
-            done
-          find .parked -depth -type d -empty -delete ;;
+  park) for p in $(evidence .); do mkdir -p ".parked/$(dirname "$p")"; mv "$p" ".parked/$p"; done ;;
+  unpark) for p in $(evidence .parked); do
+            if [ -e "$p" ]; then echo "$p exists: left .parked/$p where it is" >&2; else mv ".parked/$p" "$p"; fi
+          done
+          [ ! -d .parked ] || find .parked -depth -type d -empty -delete ;;
   *) echo "usage: $0 park|unpark" >&2; exit 2 ;;
 esac
 git ls-files -z | xargs -0 du -cb 2>/dev/null | tail -1 | sed 's/total/bytes of tracked files present/'
