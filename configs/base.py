@@ -29,6 +29,7 @@ def base_config() -> ConfigDict:
         embed_norm="raw",                  # raw (paper) | rms (departure): networks.EMBED_NORMS
         goal_cosine=False,                 # departure: the core also reads cos(z_S, z_G)
         pointgoal="none",                  # none | oracle (diagnostic) | aux (departure): networks.POINTGOALS
+        goal_fusion="late",                # late (paper) | early (departure: the encoder reads rgb ⊕ goal image)
         spm_hidden=(1024,), spm_out=1024,  # SPM output 1024: best of {256, 1024, 2048} (paper ablation)
         action_embed=32, core="lstm", core_hidden=512, core_layers=2,
         dtype="float32",
@@ -50,7 +51,7 @@ def base_config() -> ConfigDict:
         image_size=128,                    # rendered square frame (px); CLIP resizes to its own size
         hfov_deg=CameraConfig.hfov_deg,
         min_geodesic=TaskConfig.min_geodesic, max_geodesic=TaskConfig.max_geodesic,
-        goal_rgb=False,                    # layout_only agents need the goal image
+        goal_rgb=False,                    # render the goal image: agents that read it (layout_only, early fusion) need it
         goal_store="",                     # .npz from `python -m psljax.goal_store build`; "" builds one
     ))
     c.store = ConfigDict(dict(

@@ -72,7 +72,7 @@ SCHEMA: dict[str, Rule] = {
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
     "agent.dtype": TEXT, "agent.encoder_pool": TEXT, "agent.spm_product": BOOL,
     "agent.encoder_film": BOOL, "agent.goal_cosine": BOOL,
-    "agent.pointgoal": TEXT, "agent.embed_norm": TEXT,  # their values: networks.NetworkConfig
+    "agent.pointgoal": TEXT, "agent.embed_norm": TEXT, "agent.goal_fusion": TEXT,  # their values: networks.NetworkConfig
     "clip.name": Rule("a non-empty string", lambda v: isinstance(v, str) and v != ""),
     "clip.pretrained": Rule("a string or None", lambda v: v is None or isinstance(v, str)),
     "clip.seed": integer(0), "clip.dtype": one_of("float32", "bfloat16", "float16"),
@@ -140,7 +140,10 @@ def validate(config) -> None:
         raise ValueError(f"store.num_keep = {store.num_keep}: must be <= store.num_yaws x len(store.pitches_deg) "
                          f"= {views} (the candidate views per goal)")
     parse_houses(env.houses)
-    agent_config(config.agent)
+    agent = agent_config(config.agent)
+    if "goal_rgb" in agent.inputs and not env.goal_rgb:
+        raise ValueError(f"env.goal_rgb = False: this agent (kind {agent.kind!r}, goal_fusion {agent.goal_fusion!r}) "
+                         "reads the goal image; set --config.env.goal_rgb=true")
 
 
 def load_run_config(run_dir: str) -> ConfigDict:

@@ -6,7 +6,9 @@ One `NavAgent` serves four agent kinds, chosen by `NetworkConfig.kind`:
   semantic_only  core input z_S ⊕ z_G ⊕ emb(a_{t-1})         (two frozen CLIP towers)
   layout_only    core input enc(sobel(rgb)) ⊕ enc_g(sobel(goal_rgb)) ⊕ emb(a_{t-1})
 With agent.encoder_film (our departure) the learnable encoder of psl and zson is enc(rgb | z_G),
-FiLM-conditioned on the goal embedding after each ResNet stage.
+FiLM-conditioned on the goal embedding after each ResNet stage. With agent.goal_fusion = "early"
+(our departure, FGPrompt's early fusion, Sun et al. 2023) it is enc(rgb ⊕ goal_rgb): the goal image
+joins the observation as three more input channels (image goals only).
 z_S, the frozen CLIP embedding of the observation, is an *input* (computed outside with the
 frozen CLIP params, never trained), so the agent's params hold only trainable weights.
 
@@ -145,6 +147,9 @@ ENCODER_POOLS = ("gap", "spatial")
 #   aux     a linear head on the core output predicts it, trained with ppo.aux_coef * MSE (a
 #           departure, after the auxiliary tasks of Ye et al. 2020); the policy never reads it.
 POINTGOALS = ("none", "oracle", "aux")
+# How the goal meets the learnable encoder: "late" (the paper: only through z_G, after the encoder);
+# "early" (departure): the encoder also reads the goal image, stacked on the observation's channels.
+GOAL_FUSIONS = ("late", "early")
 # Scale of the frozen CLIP embeddings where the agent reads them:
 #   raw  as the paper: z_S the raw image embedding (world-small: norm about 13, per-dimension RMS
 #        0.8), z_G L2-normalised (RMS 1/sqrt(D), 0.06 for D = 256), so z_G reaches the SPM about
@@ -250,6 +255,7 @@ class NetworkConfig:
     spm_product: bool = False       # departure: SPM also reads z_S * z_G (a linear layer can then sum it to the cosine)
     encoder_film: bool = False      # departure: z_O = enc(rgb | z_G), FiLM on z_G after each ResNet stage
     pointgoal: str = "none"         # POINTGOALS
+    goal_fusion: str = "late"       # GOAL_FUSIONS
     embed_norm: str = "raw"         # EMBED_NORMS: scale of z_S and z_G where the agent reads them
     goal_cosine: bool = False       # departure: the core also reads cos(z_S, z_G) (psl, semantic_only)
     action_embed: int = 32
@@ -265,6 +271,9 @@ class NetworkConfig:
             ("encoder_pool", self.encoder_pool in ENCODER_POOLS, f"one of {ENCODER_POOLS}"),
             ("pointgoal", self.pointgoal in POINTGOALS, f"one of {POINTGOALS}"),
             ("embed_norm", self.embed_norm in EMBED_NORMS, f"one of {EMBED_NORMS}"),
+            ("goal_fusion", self.goal_fusion in GOAL_FUSIONS, f"one of {GOAL_FUSIONS}"),
+            ("goal_fusion", self.goal_fusion == "late" or self.kind in ("psl", "zson"),
+             "'late' for kind 'semantic_only' or 'layout_only' (no observation encoder to fuse into)"),
             ("core", self.core in ("lstm", "gru"), "'lstm' or 'gru'"),
             ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
             ("encoder_film", not self.encoder_film or self.kind in ("psl", "zson"),
@@ -282,7 +291,8 @@ class NetworkConfig:
 
     @property
     def inputs(self) -> tuple:
-        return KIND_INPUTS[self.kind] + (("pointgoal",) if self.pointgoal != "none" else ())
+        early = ("goal_rgb",) if self.goal_fusion == "early" else ()
+        return KIND_INPUTS[self.kind] + early + (("pointgoal",) if self.pointgoal != "none" else ())
 
 
 def agent_config(cfg) -> NetworkConfig:
@@ -304,7 +314,7 @@ class NavAgent(nn.Module):
       rgb (T, B, H, W, 3) in [0, 1]     (psl, zson, layout_only)
       z_s (T, B, D) frozen CLIP embedding of rgb   (psl, semantic_only)
       goal (T, B, D) CLIP goal embedding           (psl, zson, semantic_only)
-      goal_rgb (T, B, H, W, 3) goal image          (layout_only)
+      goal_rgb (T, B, H, W, 3) goal image          (layout_only, goal_fusion 'early')
       pointgoal (T, B, 3) privileged goal position (agent.pointgoal 'oracle' reads it; 'aux' sows
         its prediction (T, B, 3) as intermediates['pointgoal'] when that collection is mutable)
       prev_action (T, B) int32, first (T, B) bool (obs_t starts an episode: state and prev action
@@ -329,12 +339,16 @@ class NavAgent(nn.Module):
         goal = scale(flat(obs["goal"])) if "goal" in c.inputs else None
         z_s = scale(flat(obs["z_s"])) if "z_s" in c.inputs else None
         cond = goal if c.encoder_film else None  # what the learnable encoder is conditioned on
+        if c.goal_fusion == "early":  # (T*B, H, W, 6): observation and goal image, channel-stacked
+            view = lambda: jnp.concatenate([flat(obs["rgb"]), flat(obs["goal_rgb"])], -1)  # noqa: E731
+        else:
+            view = lambda: flat(obs["rgb"])  # noqa: E731
         if c.kind == "psl":
             spm_in = [z_s, goal, z_s * goal] if c.spm_product else [z_s, goal]
             z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate(spm_in, -1))
-            feats = [z_sp, self._encoder("encoder")(flat(obs["rgb"]), cond)]
+            feats = [z_sp, self._encoder("encoder")(view(), cond)]
         elif c.kind == "zson":
-            feats = [self._encoder("encoder")(flat(obs["rgb"]), cond), goal]
+            feats = [self._encoder("encoder")(view(), cond), goal]
         elif c.kind == "semantic_only":
             feats = [z_s, goal]
         else:

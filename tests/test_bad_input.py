@@ -99,6 +99,8 @@ TRAIN_OVERRIDES = [
     ("env.angle_reward=atg", "env.angle_reward = 'atg'"),
     ("ppo.truncation=value", "ppo.truncation = 'value'"),
     ("agent.encoder_pool=max", "agent.encoder_pool = 'max'"),
+    ("agent.goal_fusion=mid", "agent.goal_fusion = 'mid'"),
+    ("agent.goal_fusion=early", "reads the goal image; set --config.env.goal_rgb=true"),
     ("agent.spm_product=2", "--config.agent.spm_product=2: ('Non-boolean argument to boolean flag'"),
     ("env.houses=train:0", "env.houses = 'train:0'"),
     ("env.houses=attic:2", "env.houses = 'attic:2'"),

@@ -92,6 +92,40 @@ def test_kinds_read_exactly_their_inputs(kind):
     assert ("goal_encoder" in names) == (kind == "layout_only")
 
 
+@pytest.mark.parametrize("kind", ["psl", "zson"])
+def test_early_fusion_stacks_the_goal_image_on_the_observation(kind):
+    """agent.goal_fusion = 'early': the encoder's first conv reads 6 channels, rgb then goal_rgb
+    (its goal half zeroed, the agent ignores the goal image and equals the same agent given the
+    observation's channels alone); the goal image then moves the outputs; kinds without an
+    observation encoder refuse it."""
+    cfg = networks.NetworkConfig(kind=kind, core="gru", goal_fusion="early", **SMALL)
+    assert "goal_rgb" in cfg.inputs
+    agent = networks.NavAgent(cfg)
+    obs = make_obs(cfg, jax.random.key(4))
+    params = jax.jit(networks.init_params, static_argnums=0)(agent, jax.random.key(0), obs, agent.initial_carry(B))
+    apply = jax.jit(agent.apply)
+    stem = [k for k in params["params"]["encoder"]["ResNet_0"] if "Conv" in k][0]
+    kernel = params["params"]["encoder"]["ResNet_0"][stem]["kernel"]
+    assert kernel.shape[2] == 6
+    base = apply(params, obs, agent.initial_carry(B))[1]
+    moved = apply(params, dict(obs, goal_rgb=obs["goal_rgb"] * 0.5 + 0.2), agent.initial_carry(B))[1]
+    assert not np.allclose(moved, base, atol=1e-6)
+    # Normalisation maps each channel x to (x - 0.5) / 0.25: a goal image of 0.5 everywhere feeds
+    # zeros, so with any kernel the goal half adds nothing; the late agent with the rgb half of
+    # the kernel must then give the same outputs.
+    late_cfg = dataclasses.replace(cfg, goal_fusion="late")
+    late = jax.tree.map(lambda a: a, params)
+    late["params"]["encoder"]["ResNet_0"][stem]["kernel"] = kernel[:, :, :3]
+    grey = dict(obs, goal_rgb=jnp.full_like(obs["goal_rgb"], 0.5))
+    np.testing.assert_allclose(apply(params, grey, agent.initial_carry(B))[1],
+                               jax.jit(networks.NavAgent(late_cfg).apply)(late, {k: v for k, v in obs.items() if k != "goal_rgb"},
+                                                                          agent.initial_carry(B))[1], atol=1e-5)
+    with pytest.raises(ValueError, match="agent.goal_fusion"):
+        networks.NetworkConfig(kind="semantic_only", goal_fusion="early")
+    with pytest.raises(ValueError, match="agent.goal_fusion"):
+        networks.NetworkConfig(goal_fusion="mid")
+
+
 @pytest.mark.parametrize("pointgoal", networks.POINTGOALS)
 def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
     """'oracle': the policy moves with obs['pointgoal']; 'aux': it does not, and a linear head on
