@@ -3,7 +3,9 @@
 # navigator's goal-view store (17 MB) and the slim wheels (17 MB) that leaves too little room for
 # the committed evidence (docs/learning/runs, pretrained/*/eval: about 27 MB), which no GPU command
 # reads. `park` moves those folders to .parked/ (ignored) before a run call; `unpark` puts them
-# back after it. git status shows them deleted while parked.
+# back after it. git status shows them deleted while parked. The shipped folder's eval datasets move
+# too: a local eval.py that reads pretrained/*/eval/datasets while they are parked fails, so copy
+# them under runs/ first for evaluations that run beside device calls.
 # Usage: bash scripts/device_park.sh park|unpark
 set -eu
 cd "$(dirname "$0")/.."
