@@ -25,6 +25,7 @@ from typing import Any
 import flax.struct
 import jax.numpy as jnp
 import numpy as np
+import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
 
@@ -237,7 +238,12 @@ def device_field(field: np.ndarray, cell: float, dtype=jnp.float32, margin: int 
     diagonal, 0.035 m at 0.05 m cells, from the position that was tested), so the reachable
     values are extended `margin` cells into blocked cells: each such cell takes the smallest
     neighbour value plus the step length (the path first steps back onto free floor).
-    Everything else is UNREACHABLE.
+    Every cell still without a value (a pocket the 8-connected grid cannot enter, which a step
+    that clips a corner between two footprints can; or the inside of furniture) is snapped, as
+    habitat snaps a position to its navmesh: it takes the value of the nearest cell with one
+    (Euclidean, `snap_to_reachable`) plus the straight distance to it. So every position in the
+    grid reads a finite distance, and a reward never pays d_{t-1} - UNREACHABLE. Only fields
+    with no reachable cell at all stay UNREACHABLE (and points outside the grid, `lookup`).
     """
     out = np.asarray(field, np.float64)
     steps = [(dy, dx, cell * math.hypot(dy, dx)) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
@@ -248,7 +254,27 @@ def device_field(field: np.ndarray, cell: float, dtype=jnp.float32, margin: int 
         for dy, dx, length in steps:
             best = np.minimum(best, padded[..., 1 + dy:1 + dy + h, 1 + dx:1 + dx + w] + length)
         out = np.where(np.isfinite(out), out, best)
+    out = snap_to_reachable(out, cell)
     return np.where(np.isfinite(out), np.minimum(out, UNREACHABLE), UNREACHABLE).astype(dtype)
+
+
+def snap_to_reachable(field: np.ndarray, cell: float) -> np.ndarray:
+    """Field(s) (..., H, W) float64 with each +inf cell replaced by field[c] + |cell - c| (m), c its
+    nearest finite cell (Euclidean; `scipy.ndimage.distance_transform_edt`); slices with no
+    finite cell are left as they are. Slices that share a finite mask (one house's goals) share
+    one transform."""
+    flat = field.reshape((-1,) + field.shape[-2:]).copy()
+    transforms = {}
+    for i, f in enumerate(flat):
+        reach = np.isfinite(f)
+        if reach.all() or not reach.any():
+            continue
+        key = np.packbits(reach).tobytes()
+        if key not in transforms:
+            transforms[key] = scipy.ndimage.distance_transform_edt(~reach, sampling=cell, return_indices=True)
+        dist, (iy, ix) = transforms[key]
+        flat[i] = np.where(reach, f, f[iy, ix] + dist)
+    return flat.reshape(field.shape)
 
 
 # ----------------------------------------------------------------------------------------------

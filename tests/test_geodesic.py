@@ -218,11 +218,11 @@ def test_geodesic_distance_and_bad_goals(grid):
         geodesic.distance_field(grid, (10.0, 1.0))
 
 
-def _extended_ref(field, cell, iy, ix, margin=2):
-    """Device value of cell (iy, ix): the field where finite, else, within `margin` cells
-    (Chebyshev) of finite cells, the least field + octile distance over the nearest ring."""
+def _margin_ref(field, cell, iy, ix, margin=2):
+    """The field at (iy, ix) where finite, else, within `margin` cells (Chebyshev) of finite
+    cells, the least field + octile distance over the nearest ring, else inf."""
     if np.isfinite(field[iy, ix]):
-        return min(field[iy, ix], geodesic.UNREACHABLE)
+        return field[iy, ix]
     h, w = field.shape
     for ring in range(1, margin + 1):
         best = math.inf
@@ -233,7 +233,46 @@ def _extended_ref(field, cell, iy, ix, margin=2):
                     best = min(best, field[qy, qx] + cell * (max(a, b) - min(a, b) + math.sqrt(2) * min(a, b)))
         if best < math.inf:
             return best
-    return geodesic.UNREACHABLE
+    return math.inf
+
+
+def _margin_field(field, cell):
+    return np.array([[_margin_ref(field, cell, y, x) for x in range(field.shape[1])] for y in range(field.shape[0])])
+
+
+def _extended_ref(ext, cell, iy, ix):
+    """The values the device may give cell (iy, ix), by brute force, from ext = `_margin_field`:
+    its margin value where it has one, else ext[c] + |(iy, ix) - c| over its nearest cells c
+    with a margin value (Euclidean; every tie), else UNREACHABLE."""
+    if np.isfinite(ext[iy, ix]):
+        return [min(ext[iy, ix], geodesic.UNREACHABLE)]
+    finite = np.argwhere(np.isfinite(ext))
+    if not len(finite):
+        return [geodesic.UNREACHABLE]
+    d = np.hypot(*(finite - (iy, ix)).T) * cell
+    return [ext[qy, qx] + d.min() for qy, qx in finite[d <= d.min() + 1e-9]]
+
+
+def test_pockets_the_grid_cannot_enter_are_snapped_to_the_nearest_reachable_cell():
+    """A free pocket walled off on the grid (a step that clips a corner can still land in one):
+    its cells, and the walls' deeper cells, read the nearest reachable cell's value plus the
+    straight distance to it (brute force, every tie allowed), never UNREACHABLE; reachable
+    cells and the 2-cell margin keep their values; a field with no reachable cell stays
+    UNREACHABLE."""
+    cell = 0.05
+    free = np.ones((20, 24), bool)
+    free[4:13, 6:16] = False
+    free[7:10, 9:13] = True  # the pocket: 3 x 4 free cells inside a 3-cell-thick wall
+    field = geodesic.distance_field(geodesic.Grid(free=free, origin=np.zeros(2, np.float32), cell=cell),
+                                    np.array([[17, 2]]), goals_are_cells=True)
+    assert np.isinf(field[7:10, 9:13]).all()
+    dev = geodesic.device_field(field, cell, np.float64)
+    assert (dev < geodesic.UNREACHABLE).all()
+    ext = _margin_field(field, cell)
+    for iy, ix in np.argwhere(np.isinf(field)):
+        assert min(abs(dev[iy, ix] - a) for a in _extended_ref(ext, cell, iy, ix)) < 1e-6, (iy, ix)
+    np.testing.assert_array_equal(dev[np.isfinite(field)], field[np.isfinite(field)])
+    assert (geodesic.device_field(np.full((2, 3, 4), np.inf), cell) == geodesic.UNREACHABLE).all()
 
 
 def test_device_lookup_is_a_jittable_gather(scene, grid):
@@ -244,13 +283,14 @@ def test_device_lookup_is_a_jittable_gather(scene, grid):
     xy = rng.uniform([-0.5, -0.5], [6.5, 3.0], (8, 5, 2)).astype(np.float32)
     lookup = jax.jit(jax.vmap(geodesic.lookup, in_axes=(None, None, None, 0)), static_argnums=2)
     got = lookup(jnp.asarray(dev), jnp.asarray(grid.origin), grid.cell, jnp.asarray(xy))
+    ext = _margin_field(field, grid.cell)
     chex.assert_shape(got, (8, 5))
     chex.assert_type(got, jnp.float32)
     for p, g in zip(xy.reshape(-1, 2), np.asarray(got).reshape(-1)):
         iy, ix = geodesic.world_to_cell_np(grid, p)
         inside = 0 <= iy < grid.shape[0] and 0 <= ix < grid.shape[1]
-        want = _extended_ref(field, grid.cell, iy, ix) if inside else geodesic.UNREACHABLE
-        assert g == pytest.approx(want, rel=1e-3)
+        allowed = _extended_ref(ext, grid.cell, iy, ix) if inside else [geodesic.UNREACHABLE]
+        assert min(abs(g - a) / a for a in allowed) < 1e-3
     # Every collision-free pose reads a finite distance, even where its nearest cell is blocked.
     boxes, _ = geodesic.footprint_boxes(scene)
     pts = rng.uniform([0.0, 0.0], [6.0, 2.5], (4000, 2))
