@@ -2,8 +2,8 @@
 
 Motion is kinematic, as in habitat: MOVE_FORWARD proposes (x, y) + forward_step * (cos yaw,
 sin yaw); MJX places the agent there (`mjx.kinematics`) and collides it with the house's
-collision proxies (`mjx.collision`); if the agent would come within `agent.clearance` of a proxy the
-step does not happen (no sliding) and `collided` is True. Turns and tilts never collide (the
+collision proxies (`mjx.collision`); if the agent would come within `agent.clearance` of a proxy
+there, or halfway there, the step does not happen (no sliding) and `collided` is True. Turns and tilts never collide (the
 agent is vertical and round); pitch saturates at +-pitch_limit.
 
 The MJX collider is a sphere of radius agent.radius + agent.clearance at half the agent's height (see
@@ -160,9 +160,12 @@ def move_agent(mjx_model: mjx.Model, geoms: WorldGeoms, pose: AgentPose, action:
                agent: AgentConfig = AgentConfig()) -> tuple[AgentPose, jax.Array]:
     """Apply one discrete action (STOP .. LOOK_DOWN) to one agent: (new pose, collided).
 
-    MOVE_FORWARD: xy += forward_step * (cos yaw, sin yaw) unless MJX finds contact there, then the
-    pose is unchanged and collided is True; only the end position is checked, which cannot skip an
-    obstacle while forward_step < 2 * radius (checked). TURN_LEFT/RIGHT: yaw +-= turn, wrapped to
+    MOVE_FORWARD: xy += forward_step * (cos yaw, sin yaw) unless MJX finds contact at the end or
+    halfway, then the pose is unchanged and collided is True. The end check alone cannot skip an
+    obstacle while forward_step < 2 * radius (checked), but it lets a step cut a proxy's corner (the
+    body passed up to 4 cm into furniture, and into pockets the geodesic grid cannot enter); with
+    the halfway check the collider's path comes at most r_c - sqrt(r_c^2 - (step / 4)^2) inside
+    its clearance (0.011 m for r_c = radius + clearance = 0.19 m, step 0.25 m). TURN_LEFT/RIGHT: yaw +-= turn, wrapped to
     [-pi, pi). LOOK_UP/DOWN: pitch +-= tilt, clipped to +-pitch_limit. STOP: nothing.
     Call inside jit with mjx_model closed over; vmap over agents (geoms gathered per agent).
     """
@@ -172,7 +175,8 @@ def move_agent(mjx_model: mjx.Model, geoms: WorldGeoms, pose: AgentPose, action:
     forward = action == MOVE_FORWARD
     heading = jnp.stack([jnp.cos(pose.yaw), jnp.sin(pose.yaw)])
     proposed = pose.xy + agent.forward_step * heading
-    collided = forward & in_collision(mjx_model, geoms, proposed)
+    checked = jnp.stack([pose.xy + 0.5 * agent.forward_step * heading, proposed])  # halfway, end
+    collided = forward & jnp.any(jax.vmap(lambda xy: in_collision(mjx_model, geoms, xy))(checked))
     xy = jnp.where(forward & ~collided, proposed, pose.xy)
     turn = (action == TURN_LEFT).astype(jnp.float32) - (action == TURN_RIGHT).astype(jnp.float32)
     tilt = (action == LOOK_UP).astype(jnp.float32) - (action == LOOK_DOWN).astype(jnp.float32)

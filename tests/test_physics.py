@@ -155,12 +155,21 @@ def test_random_rollouts_never_penetrate(houses, rollout):
         # every visited pose keeps the clearance (independent NumPy reference)
         xy = np.concatenate([np.asarray(start.xy)[env], traj.xy[:, env].reshape(-1, 2)])
         assert clearance_reference(xy, scene).min() >= AGENT.radius + AGENT.clearance - 1e-4
-        # every collided flag is what the reference says about the proposed position
+        # every collided flag is what the reference says about the proposed position and the
+        # point halfway there
         heading = np.stack([np.cos(prev_yaw), np.sin(prev_yaw)], -1)
-        proposed = (prev_xy + AGENT.forward_step * heading)[:, env][forward[:, env]]
-        ref = clearance_reference(proposed, scene) - (AGENT.radius + AGENT.clearance)
+        ref = np.minimum.reduce([
+            clearance_reference((prev_xy + f * AGENT.forward_step * heading)[:, env][forward[:, env]], scene)
+            for f in (0.5, 1.0)]) - (AGENT.radius + AGENT.clearance)
         sure = np.abs(ref) > 1e-4
         np.testing.assert_array_equal(collided[:, env][forward[:, env]][sure], ref[sure] < 0)
+        # no step cuts a corner: along every step taken (21 points) the collider keeps its
+        # clearance up to the bound of move_agent's docstring (the body enters no proxy by 1 mm)
+        taken = (forward & ~collided)[:, env]
+        a, b = prev_xy[:, env][taken], traj.xy[:, env][taken]
+        path = np.stack([a + (b - a) * f for f in np.linspace(0, 1, 21)], 1).reshape(-1, 2)
+        r_c, quarter = AGENT.radius + AGENT.clearance, AGENT.forward_step / 4
+        assert clearance_reference(path, scene).min() >= math.sqrt(r_c ** 2 - quarter ** 2) - 1e-4
         # CPU MuJoCo on the scene's own MJCF (capsule agent, exact): no contact at any 25th pose
         m = mujoco.MjModel.from_xml_string(scene_to_mjcf(scene))
         d = mujoco.MjData(m)
