@@ -339,16 +339,16 @@ class NavAgent(nn.Module):
         goal = scale(flat(obs["goal"])) if "goal" in c.inputs else None
         z_s = scale(flat(obs["z_s"])) if "z_s" in c.inputs else None
         cond = goal if c.encoder_film else None  # what the learnable encoder is conditioned on
-        if c.goal_fusion == "early":  # (T*B, H, W, 6): observation and goal image, channel-stacked
-            view = lambda: jnp.concatenate([flat(obs["rgb"]), flat(obs["goal_rgb"])], -1)  # noqa: E731
-        else:
-            view = lambda: flat(obs["rgb"])  # noqa: E731
+        frames = None  # what the learnable encoder of psl and zson reads
+        if c.kind in ("psl", "zson"):  # early fusion: (T*B, H, W, 6), observation and goal image channel-stacked
+            frames = flat(obs["rgb"]) if c.goal_fusion == "late" else jnp.concatenate(
+                [flat(obs["rgb"]), flat(obs["goal_rgb"])], -1)
         if c.kind == "psl":
             spm_in = [z_s, goal, z_s * goal] if c.spm_product else [z_s, goal]
             z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate(spm_in, -1))
-            feats = [z_sp, self._encoder("encoder")(view(), cond)]
+            feats = [z_sp, self._encoder("encoder")(frames, cond)]
         elif c.kind == "zson":
-            feats = [self._encoder("encoder")(view(), cond), goal]
+            feats = [self._encoder("encoder")(frames, cond), goal]
         elif c.kind == "semantic_only":
             feats = [z_s, goal]
         else:
