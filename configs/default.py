@@ -11,7 +11,8 @@ auxiliary goal-position loss (`agent.pointgoal=aux`: a training-only head predic
 is; the policy never reads it), and time-limit steps treated as terminal (habitat-baselines), it
 reaches 12.0 % ImageNav success on 200 val episodes (10 held-out 2-room houses, goals 1-3 m away;
 3 training seeds, 95 % interval 8.2-16.2; a rerun of the same seeds gave 11.0 %, 6.3-16.0, and
-13.7 %, 10.9-16.4, on eval.py's default 500 episodes in 20 val houses), and
+13.7 %, 10.9-16.4, on eval.py's default 500 episodes in 20 val houses, and 14.3 %, 11.8-16.9,
+on them after the tenth session's world fixes), and
 its training success climbs to 10-20 % in the last 30k steps. Without the loss: 5.5 % (3.0-8.5).
 Random policy 3.0 %, forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind
 this.
