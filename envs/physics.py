@@ -3,8 +3,8 @@
 Motion is kinematic, as in habitat: MOVE_FORWARD proposes (x, y) + forward_step * (cos yaw,
 sin yaw); MJX places the agent there (`mjx.kinematics`) and collides it with the house's
 collision proxies (`mjx.collision`); if the agent would come within `agent.clearance` of a proxy
-there, or halfway there, the step does not happen (no sliding) and `collided` is True. Turns and tilts never collide (the
-agent is vertical and round); pitch saturates at +-pitch_limit.
+there, or halfway there, the step does not happen (no sliding) and `collided` is True. Turns and
+tilts never collide (the agent is vertical and round); pitch saturates at +-pitch_limit.
 
 The MJX collider is a sphere of radius agent.radius + agent.clearance at half the agent's height (see
 `envs.mjcf.agent_xml`): against proxies spanning the whole agent band it has exactly the contacts
@@ -165,8 +165,9 @@ def move_agent(mjx_model: mjx.Model, geoms: WorldGeoms, pose: AgentPose, action:
     obstacle while forward_step < 2 * radius (checked), but it lets a step cut a proxy's corner (the
     body passed up to 4 cm into furniture, and into pockets the geodesic grid cannot enter); with
     the halfway check the collider's path comes at most r_c - sqrt(r_c^2 - (step / 4)^2) inside
-    its clearance (0.011 m for r_c = radius + clearance = 0.19 m, step 0.25 m). TURN_LEFT/RIGHT: yaw +-= turn, wrapped to
-    [-pi, pi). LOOK_UP/DOWN: pitch +-= tilt, clipped to +-pitch_limit. STOP: nothing.
+    its clearance (0.011 m for r_c = radius + clearance = 0.19 m, step 0.25 m).
+    TURN_LEFT/RIGHT: yaw +-= turn, wrapped to [-pi, pi). LOOK_UP/DOWN: pitch +-= tilt, clipped
+    to +-pitch_limit. STOP: nothing.
     Call inside jit with mjx_model closed over; vmap over agents (geoms gathered per agent).
     """
     if agent.forward_step >= 2 * agent.radius:

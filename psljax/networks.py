@@ -38,6 +38,8 @@ KIND_INPUTS = {
     "semantic_only": ("z_s", "goal"),
     "layout_only": ("rgb", "goal_rgb"),
 }
+# The kinds whose learnable encoder reads the observation (FiLM and early fusion apply to them).
+OBSERVATION_ENCODER_KINDS = ("psl", "zson")
 
 
 # ----------------------------------------------------------------------------- ResNet (GroupNorm)
@@ -272,11 +274,11 @@ class NetworkConfig:
             ("pointgoal", self.pointgoal in POINTGOALS, f"one of {POINTGOALS}"),
             ("embed_norm", self.embed_norm in EMBED_NORMS, f"one of {EMBED_NORMS}"),
             ("goal_fusion", self.goal_fusion in GOAL_FUSIONS, f"one of {GOAL_FUSIONS}"),
-            ("goal_fusion", self.goal_fusion == "late" or self.kind in ("psl", "zson"),
+            ("goal_fusion", self.goal_fusion == "late" or self.kind in OBSERVATION_ENCODER_KINDS,
              "'late' for kind 'semantic_only' or 'layout_only' (no observation encoder to fuse into)"),
             ("core", self.core in ("lstm", "gru"), "'lstm' or 'gru'"),
             ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
-            ("encoder_film", not self.encoder_film or self.kind in ("psl", "zson"),
+            ("encoder_film", not self.encoder_film or self.kind in OBSERVATION_ENCODER_KINDS,
              "false for kind 'semantic_only' or 'layout_only' (no goal-conditioned encoder)"),
             ("goal_cosine", not self.goal_cosine or self.kind in ("psl", "semantic_only"),
              "false for kind 'zson' or 'layout_only' (no z_S)"),
@@ -339,8 +341,8 @@ class NavAgent(nn.Module):
         goal = scale(flat(obs["goal"])) if "goal" in c.inputs else None
         z_s = scale(flat(obs["z_s"])) if "z_s" in c.inputs else None
         cond = goal if c.encoder_film else None  # what the learnable encoder is conditioned on
-        frames = None  # what the learnable encoder of psl and zson reads
-        if c.kind in ("psl", "zson"):  # early fusion: (T*B, H, W, 6), observation and goal image channel-stacked
+        frames = None  # what the learnable encoder reads; early fusion: (T*B, H, W, 6), rgb then goal image
+        if c.kind in OBSERVATION_ENCODER_KINDS:
             frames = flat(obs["rgb"]) if c.goal_fusion == "late" else jnp.concatenate(
                 [flat(obs["rgb"]), flat(obs["goal_rgb"])], -1)
         if c.kind == "psl":

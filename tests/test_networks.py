@@ -94,10 +94,9 @@ def test_kinds_read_exactly_their_inputs(kind):
 
 @pytest.mark.parametrize("kind", ["psl", "zson"])
 def test_early_fusion_stacks_the_goal_image_on_the_observation(kind):
-    """agent.goal_fusion = 'early': the encoder's first conv reads 6 channels, rgb then goal_rgb
-    (its goal half zeroed, the agent ignores the goal image and equals the same agent given the
-    observation's channels alone); the goal image then moves the outputs; kinds without an
-    observation encoder refuse it."""
+    """agent.goal_fusion = 'early': the encoder's first conv reads 6 channels, rgb then goal_rgb;
+    the goal image moves the outputs; a grey goal image (zero after normalisation) gives the late
+    agent whose stem is the rgb half of that conv; kinds without an observation encoder refuse it."""
     cfg = networks.NetworkConfig(kind=kind, core="gru", goal_fusion="early", **SMALL)
     assert "goal_rgb" in cfg.inputs
     agent = networks.NavAgent(cfg)
