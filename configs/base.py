@@ -18,6 +18,9 @@ def base_config() -> ConfigDict:
     c.seed = 0
     c.total_steps = 1_000_000_000          # 1G env steps (paper)
     c.distributed = False                  # several hosts: jax.distributed from JAX_* variables (README)
+    # The learnable encoder's starting weights: a `python -m psljax.encoder_pretrain` file (the part
+    # OVRL plays in the paper; ours is contrastive, a departure), or "" for a random start.
+    c.encoder_init = ""
 
     c.agent = ConfigDict(dict(
         kind="psl",                        # psl | zson | semantic_only | layout_only

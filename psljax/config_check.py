@@ -67,6 +67,7 @@ POSITIVE = integer(1)
 # Every key of a recipe (configs/base.py) and the values it may take.
 SCHEMA: dict[str, Rule] = {
     "name": NAME, "seed": integer(0), "total_steps": POSITIVE, "distributed": BOOL,
+    "encoder_init": TEXT,  # its file: encoder_pretrain.load_encoder
     **{f"agent.{k}": POSITIVE for k in ("encoder_width", "encoder_groups", "encoder_size", "embed_dim", "spm_out",
                                         "action_embed", "core_hidden", "core_layers")},
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
@@ -141,6 +142,9 @@ def validate(config) -> None:
                          f"= {views} (the candidate views per goal)")
     parse_houses(env.houses)
     agent = agent_config(config.agent)
+    if config.encoder_init:  # reads the file's meta only: the architecture it fits
+        from psljax.encoder_pretrain import check_encoder_file
+        check_encoder_file(config.encoder_init, agent)
     if "goal_rgb" in agent.inputs and not env.goal_rgb:
         raise ValueError(f"env.goal_rgb = False: this agent (kind {agent.kind!r}, goal_fusion {agent.goal_fusion!r}) "
                          "reads the goal image; set --config.env.goal_rgb=true")

@@ -309,6 +309,13 @@ def agent_config(cfg) -> NetworkConfig:
     return NetworkConfig(**d)
 
 
+def observation_encoder(c: NetworkConfig, name: str = "encoder") -> ObservationEncoder:
+    """The learnable encoder z_O that a NavAgent of architecture `c` builds under `name` (its
+    pretraining, `psljax.encoder_pretrain`, builds the same one)."""
+    return ObservationEncoder(c.encoder, c.encoder_width, c.encoder_groups, c.encoder_size,
+                              c.embed_dim, c.encoder_pool, jnp.dtype(c.dtype), name=name)
+
+
 class NavAgent(nn.Module):
     """Actor-critic navigation agent.
 
@@ -327,9 +334,7 @@ class NavAgent(nn.Module):
     cfg: NetworkConfig
 
     def _encoder(self, name):
-        c = self.cfg
-        return ObservationEncoder(c.encoder, c.encoder_width, c.encoder_groups, c.encoder_size,
-                                  c.embed_dim, c.encoder_pool, jnp.dtype(c.dtype), name=name)
+        return observation_encoder(self.cfg, name)
 
     @nn.compact
     def __call__(self, obs, carry):

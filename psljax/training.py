@@ -59,7 +59,7 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
                                 _leaf_shardings(abstract, trainer.shardings))
         runner = trainer.unlean(checkpoint.restore(checkpoint.manager(run_dir, 1), step, abstract))
     else:
-        runner = trainer.init(key, frozen)
+        runner = initial_runner(trainer, config, key, frozen)
     compiled = trainer.update_chunk.lower(runner, frozen).compile()
     jax.block_until_ready(runner)
     if resume:
@@ -128,6 +128,18 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
         print(f"interrupted: final checkpoint of update {int(runner.learner.update_step)} written")
     print(f"trained {done} steps in {time.time() - t_train:.1f}s; run dir {run_dir}")
     return runner, last
+
+
+def initial_runner(trainer, config: ConfigDict, key, frozen):
+    """A new run's training state: `trainer.init`, with the learnable encoder's weights read from
+    config.encoder_init when it names a file (Adam's moments start at 0 either way)."""
+    runner = trainer.init(key, frozen)
+    if config.encoder_init:
+        from psljax import encoder_pretrain, networks
+        encoder = encoder_pretrain.load_encoder(config.encoder_init, networks.agent_config(config.agent))
+        params = encoder_pretrain.with_encoder(runner.learner.params, encoder, config.encoder_init)
+        runner = runner.replace(learner=runner.learner.replace(params=params))
+    return runner
 
 
 class StopRequest:

@@ -1,0 +1,333 @@
+"""Self-supervised pretraining of the learnable observation encoder: the part OVRL plays in PSL.
+
+PSL starts its learnable encoder from OVRL weights (a ResNet-50 trained with DINO on indoor
+images before any RL); psljax's RL otherwise starts it at random. This pretrains the very
+`networks.ObservationEncoder` a recipe's agent builds, on renders of training houses, and writes
+its weights for `--config.encoder_init=FILE`.
+
+Departure (ours): the objective is InfoNCE on place pairs, not DINO. A pair is two views of one
+place: the second camera stands within `shift_m` of the first and turns by up to `turn_deg`, at
+the same pitch. Both frames get RL's augmentation (`psljax.augment`). With u_i, v_i the
+L2-normalised projections of pair i in a batch of B,
+    L = 1/2 [CE(u V^T / tau, i) + CE(v U^T / tau, i)]          (symmetric InfoNCE, tau = 0.1)
+so the encoder learns what tells one place from the others, which no RL reward has to teach it.
+The projection head (Linear, ReLU, Linear) is dropped after pretraining.
+
+  python -m psljax.encoder_pretrain --config=configs/default.py --houses train:256 --out FILE
+
+Files are `goal_store.save_checked_npz` archives: the encoder's params (flattened with '/') and a
+meta that names the architecture fields (ENCODER_FIELDS) and camera they were made for, the
+houses, steps, losses, and place-retrieval accuracy on held-out val houses before and after.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+import zipfile
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import traverse_util
+
+from envs.cli import cli
+from envs.config import AgentConfig
+from envs.geodesic import footprint_boxes, rect_distance
+from envs.physics import free_start_poses, wrap_angle
+from psljax import networks
+from psljax.augment import augment
+from psljax.clip import l2_normalize
+
+# NetworkConfig fields that fix the encoder's params; a file made for others is refused.
+ENCODER_FIELDS = ("encoder", "encoder_width", "encoder_groups", "encoder_size", "embed_dim", "encoder_pool")
+PITCH_CHOICES = (0.0, -1.0, 1.0)   # pitch of a pair in tilt steps (the agent mostly looks level)
+PITCH_PROBS = (0.7, 0.15, 0.15)
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainSettings:
+    """shift_m: the second view's camera within this distance (m, uniform on the disc); turn_deg:
+    its yaw within +-turn_deg; tau: InfoNCE temperature; proj_dim: projection head output."""
+
+    pairs: int = 16384
+    steps: int = 1500
+    batch: int = 256
+    lr: float = 1e-3
+    tau: float = 0.1
+    proj_dim: int = 64
+    shift_m: float = 0.25
+    turn_deg: float = 30.0
+    seed: int = 0
+
+    def __post_init__(self):
+        for f in ("pairs", "steps", "batch", "proj_dim"):
+            if not (isinstance(getattr(self, f), int) and getattr(self, f) >= 1):
+                raise ValueError(f"encoder pretraining: {f} = {getattr(self, f)!r} must be an integer >= 1")
+        for f in ("lr", "tau"):
+            if not (math.isfinite(getattr(self, f)) and getattr(self, f) > 0):
+                raise ValueError(f"encoder pretraining: {f} = {getattr(self, f)!r} must be a finite number > 0")
+        if self.batch > self.pairs:
+            raise ValueError(f"encoder pretraining: batch = {self.batch} must be <= pairs = {self.pairs}")
+        if not 0 <= self.shift_m < 1 or not 0 <= self.turn_deg <= 180:
+            raise ValueError(f"encoder pretraining: shift_m = {self.shift_m} must be in [0, 1) m and "
+                             f"turn_deg = {self.turn_deg} in [0, 180]")
+
+
+def sample_pairs(scenes, num: int, rng: np.random.Generator, settings: PretrainSettings,
+                 agent: AgentConfig = AgentConfig()) -> dict[str, np.ndarray]:
+    """Camera poses of `num` place pairs in `scenes` (host NumPy): scene (num,), and for views a
+    and b: xy (num, 2) m, yaw (num,) rad, pitch (num,) rad. View a stands where an agent may stand
+    (`physics.free_start_poses`); view b moves by up to shift_m (kept only where an agent fits,
+    else it stays at a's place) and turns by up to turn_deg."""
+    scene, xy_a = free_start_poses(scenes, num, rng, agent)
+    yaw_a = rng.uniform(-np.pi, np.pi, num)
+    pitch = np.radians(agent.tilt_deg) * rng.choice(PITCH_CHOICES, num, p=PITCH_PROBS)
+    r = settings.shift_m * np.sqrt(rng.uniform(size=num))
+    phi = rng.uniform(-np.pi, np.pi, num)
+    xy_b = xy_a + np.stack([r * np.cos(phi), r * np.sin(phi)], -1)
+    for s, sc in enumerate(scenes):
+        rows = np.flatnonzero(scene == s)
+        boxes, _ = footprint_boxes(sc, agent.height)
+        clear = rect_distance(xy_b[rows], boxes).min(-1, initial=np.inf) > agent.radius + agent.clearance
+        xy_b[rows[~clear]] = xy_a[rows[~clear]]
+    yaw_b = wrap_angle(yaw_a + np.radians(settings.turn_deg) * rng.uniform(-1, 1, num))
+    f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    return {"scene": scene.astype(np.int32), "xy_a": f32(xy_a), "yaw_a": f32(yaw_a), "xy_b": f32(xy_b),
+            "yaw_b": f32(yaw_b), "pitch": f32(pitch)}
+
+
+def render_pairs(scenes, poses: dict, *, image_size: int, hfov_deg: float, camera_height: float,
+                 batch: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """RGB frames (N, H, W, 3) float16 in [0, 1] of views a and b (`envs.render`, the training
+    camera), rendered in fixed batches (one compile)."""
+    from envs import render
+    from envs.scene import stack_scenes
+    packed = jax.tree.map(jnp.asarray, stack_scenes(scenes))
+    n = len(poses["scene"])
+
+    @jax.jit
+    def frames(idx, xy, yaw, pitch):
+        pos = jnp.concatenate([xy, jnp.full(xy.shape[:1] + (1,), camera_height, xy.dtype)], -1)
+        rgb, _ = render.render_batch(packed, idx, pos, yaw, pitch, height=image_size, width=image_size,
+                                     hfov_deg=hfov_deg)
+        return rgb.astype(jnp.float16)
+
+    out = []
+    for view in ("a", "b"):
+        chunks = []
+        for start in range(0, n, batch):
+            sel = np.minimum(np.arange(start, start + batch), n - 1)
+            chunks.append(np.asarray(frames(poses["scene"][sel], poses[f"xy_{view}"][sel], poses[f"yaw_{view}"][sel],
+                                            poses["pitch"][sel]))[: n - start])
+        out.append(np.concatenate(chunks))
+    return out[0], out[1]
+
+
+class PretrainNet(nn.Module):
+    """The agent's observation encoder, then a projection head: rgb (N, H, W, 3) -> (N, proj_dim),
+    unit norm."""
+
+    cfg: networks.NetworkConfig
+    proj_dim: int
+
+    @nn.compact
+    def __call__(self, rgb):
+        z = networks.observation_encoder(self.cfg, "encoder")(rgb)
+        h = nn.relu(nn.Dense(z.shape[-1], name="proj_hidden")(z))
+        return l2_normalize(nn.Dense(self.proj_dim, name="proj_out")(h))
+
+
+def info_nce(u: jax.Array, v: jax.Array, tau: float) -> jax.Array:
+    """Symmetric InfoNCE (module docstring) of unit rows u, v (B, P): pair i is the positive of
+    row i, the other B - 1 rows its negatives."""
+    logits = u @ v.T / tau
+    labels = jnp.arange(u.shape[0])
+    ce = optax.softmax_cross_entropy_with_integer_labels
+    return 0.5 * (jnp.mean(ce(logits, labels)) + jnp.mean(ce(logits.T, labels)))
+
+
+def retrieval_accuracy(net: PretrainNet, params, rgb_a, rgb_b, batch: int) -> float:
+    """Share of anchors a_i whose nearest b (cosine of the encoder outputs z_O, no head) among
+    `batch` pairs is b_i: how well z_O tells places apart (chance 1 / batch)."""
+    enc = jax.jit(lambda p, x: l2_normalize(networks.observation_encoder(net.cfg).apply(
+        {"params": p["params"]["encoder"]}, x)))
+    hits, total = 0, 0
+    for start in range(0, len(rgb_a) - batch + 1, batch):
+        za = enc(params, jnp.asarray(rgb_a[start:start + batch], jnp.float32))
+        zb = enc(params, jnp.asarray(rgb_b[start:start + batch], jnp.float32))
+        hits += int(jnp.sum(jnp.argmax(za @ zb.T, -1) == jnp.arange(batch)))
+        total += batch
+    return hits / max(total, 1)
+
+
+def pretrain(agent_cfg: networks.NetworkConfig, rgb_a, rgb_b, settings: PretrainSettings, *,
+             augment_cfg=None, progress: bool = True) -> tuple[dict, list[float]]:
+    """Train PretrainNet on the pairs (N, H, W, 3): (its params, the loss of every step). Batches
+    of `settings.batch` pairs drawn without replacement per epoch; augment_cfg: (jitter, pad) of
+    RL's augmentation, None for none."""
+    from tqdm import tqdm
+    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion != "late":
+        raise ValueError(f"encoder pretraining: agent kind {agent_cfg.kind!r} with goal_fusion "
+                         f"{agent_cfg.goal_fusion!r} has no rgb-only observation encoder to pretrain")
+    net = PretrainNet(agent_cfg, settings.proj_dim)
+    key = jax.random.key(settings.seed)
+    key, k_init = jax.random.split(key)
+    params = net.init(k_init, jnp.asarray(rgb_a[:2], jnp.float32))
+    tx = optax.adam(settings.lr)
+    opt = tx.init(params)
+
+    @jax.jit
+    def step(params, opt, a, b, k):
+        if augment_cfg is not None:
+            ka, kb = jax.random.split(k)
+            jitter, pad = augment_cfg
+            a = augment(jax.random.key_data(jax.random.split(ka, a.shape[0])), a, jitter, pad)
+            b = augment(jax.random.key_data(jax.random.split(kb, b.shape[0])), b, jitter, pad)
+        loss, g = jax.value_and_grad(lambda p: info_nce(net.apply(p, a), net.apply(p, b), settings.tau))(params)
+        upd, opt = tx.update(g, opt, params)
+        return optax.apply_updates(params, upd), opt, loss
+
+    rng = np.random.default_rng(settings.seed)
+    n, order, pos, losses = len(rgb_a), np.array([], np.int64), 0, []
+    bar = tqdm(range(settings.steps), desc="encoder pretraining", unit="step", disable=not progress)
+    for _ in bar:
+        if pos + settings.batch > len(order):
+            order, pos = rng.permutation(n), 0
+        sel = order[pos:pos + settings.batch]
+        pos += settings.batch
+        key, k = jax.random.split(key)
+        params, opt, loss = step(params, opt, jnp.asarray(rgb_a[sel], jnp.float32),
+                                 jnp.asarray(rgb_b[sel], jnp.float32), k)
+        losses.append(float(loss))
+        if not math.isfinite(losses[-1]):
+            raise FloatingPointError(f"encoder pretraining: non-finite loss at step {len(losses) - 1}")
+        bar.set_postfix(loss=f"{losses[-1]:.3f}")
+    return params, losses
+
+
+def encoder_meta(agent_cfg: networks.NetworkConfig) -> dict:
+    """The architecture fields a file's weights fit."""
+    return {f: getattr(agent_cfg, f) for f in ENCODER_FIELDS}
+
+
+def save_encoder(path: str, params, meta: dict) -> None:
+    """Write the encoder's params (no head) and meta (`goal_store.save_checked_npz`)."""
+    from psljax.goal_store import save_checked_npz
+    flat = traverse_util.flatten_dict(jax.device_get(params["params"]["encoder"]), sep="/")
+    save_checked_npz(path, {k: np.asarray(v) for k, v in flat.items()}, {**meta, "names": sorted(flat)})
+
+
+def check_encoder_file(path: str, agent_cfg: networks.NetworkConfig, what: str = "encoder_init") -> dict:
+    """The meta of a `save_encoder` file after checking (cheap: no arrays are read) that it is
+    whole and fits an agent of architecture agent_cfg; ValueError naming the file and the first
+    architecture field that differs."""
+    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion != "late":
+        raise ValueError(f"{what} = {path!r}: agent kind {agent_cfg.kind!r} with goal_fusion {agent_cfg.goal_fusion!r} "
+                         "has no rgb-only observation encoder to start from it")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["__meta__"]))
+    except FileNotFoundError:
+        raise ValueError(f"{what} file {path} does not exist") from None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as e:
+        raise ValueError(f"{what} file {path} is not an encoder_pretrain file: {e}") from None
+    for f, want in encoder_meta(agent_cfg).items():
+        if meta.get(f) != want:
+            raise ValueError(f"{what} = {path!r} was pretrained for agent.{f} = {meta.get(f)!r}, "
+                             f"but this agent has {want!r}")
+    return meta
+
+
+def load_encoder(path: str, agent_cfg: networks.NetworkConfig, what: str = "encoder_init") -> dict:
+    """The nested encoder params of a `save_encoder` file (checksum verified) for an agent of
+    architecture agent_cfg (`check_encoder_file`)."""
+    from psljax.goal_store import load_checked_npz
+    meta = check_encoder_file(path, agent_cfg, what)
+    arrays, _ = load_checked_npz(path, meta["names"], what)
+    return traverse_util.unflatten_dict(arrays, sep="/")
+
+
+def with_encoder(params, encoder: dict, path: str):
+    """params (a NavAgent's {'params': ...}) with its 'encoder' subtree replaced by `encoder`,
+    each leaf placed like the one it replaces; ValueError naming the first leaf whose name or
+    shape differs."""
+    old = traverse_util.flatten_dict(params["params"]["encoder"], sep="/")
+    new = traverse_util.flatten_dict(encoder, sep="/")
+    if sorted(old) != sorted(new):
+        missing = sorted(set(old) ^ set(new))
+        raise ValueError(f"encoder_init = {path!r}: its parameters do not match the agent's encoder (first "
+                         f"differing name: encoder/{missing[0]})")
+    for k in old:
+        if old[k].shape != new[k].shape:
+            raise ValueError(f"encoder_init = {path!r}: encoder/{k} has shape {new[k].shape}, the agent's "
+                             f"{old[k].shape}")
+    placed = {k: jax.device_put(jnp.asarray(new[k], old[k].dtype), getattr(old[k], "sharding", None)) for k in old}
+    inner = dict(params["params"])
+    inner["encoder"] = traverse_util.unflatten_dict(placed, sep="/")
+    return {**params, "params": inner}
+
+
+@cli
+def _main(argv=None) -> None:
+    """`python -m psljax.encoder_pretrain --config=FILE --houses SPLIT:N --out FILE`: pretrain the
+    recipe's observation encoder on renders of those houses and write it for --config.encoder_init."""
+    import argparse
+    import os
+    import sys
+
+    from envs.files import check_writable
+    from psljax import experiment, recipes
+    from psljax.config_check import parse_houses
+
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(prog="python -m psljax.encoder_pretrain", description=_main.__doc__.split("\n")[0])
+    p.add_argument("--houses", default="train:256", help="training houses, split:count (keep val out)")
+    p.add_argument("--val-houses", default="val:16", help="held-out houses for the retrieval accuracy")
+    p.add_argument("--out", required=True)
+    p.add_argument("--no-progress", action="store_true")
+    for f in dataclasses.fields(PretrainSettings):
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
+    args, config, _, _ = recipes.parse_with_config(p, argv)
+    settings = PretrainSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(PretrainSettings)})
+    agent_cfg = networks.agent_config(config.agent)
+    seeds, val_seeds = parse_houses(args.houses), parse_houses(args.val_houses)
+    if set(seeds) & set(val_seeds):
+        raise ValueError(f"--houses {args.houses!r} and --val-houses {args.val_houses!r} share houses")
+    check_writable(os.path.dirname(os.path.abspath(args.out)))
+    cam, agent = experiment.camera_config(config), AgentConfig()
+    size = int(config.env.image_size)
+    aug = (float(config.augment.jitter), int(config.augment.pad)) if config.augment.enabled else None
+
+    def data(house_list, num, seed):
+        scenes = [experiment.make_house(config, s) for s in house_list]
+        poses = sample_pairs(scenes, num, np.random.default_rng(seed), settings, agent)
+        return render_pairs(scenes, poses, image_size=size, hfov_deg=cam.hfov_deg, camera_height=agent.camera_height)
+
+    t0 = time.time()
+    rgb_a, rgb_b = data(seeds, settings.pairs, settings.seed)
+    val_a, val_b = data(val_seeds, 4 * settings.batch, settings.seed + 1)
+    print(f"rendered {2 * settings.pairs} training and {8 * settings.batch} val frames at {size} px "
+          f"in {time.time() - t0:.1f}s")
+    net = PretrainNet(agent_cfg, settings.proj_dim)
+    before = retrieval_accuracy(net, net.init(jax.random.key(settings.seed), jnp.asarray(val_a[:2], jnp.float32)),
+                                val_a, val_b, settings.batch)
+    t0 = time.time()
+    params, losses = pretrain(agent_cfg, rgb_a, rgb_b, settings, augment_cfg=aug, progress=not args.no_progress)
+    t_train = time.time() - t0
+    after = retrieval_accuracy(net, params, val_a, val_b, settings.batch)
+    k = max(1, len(losses) // 20)
+    meta = {**encoder_meta(agent_cfg), "image_size": size, "hfov_deg": cam.hfov_deg, "houses": args.houses,
+            "val_houses": args.val_houses, "settings": dataclasses.asdict(settings), "recipe": config.name,
+            "loss_first": float(np.mean(losses[:k])), "loss_last": float(np.mean(losses[-k:])),
+            "val_retrieval_random_init": before, "val_retrieval": after, "train_seconds": round(t_train, 1)}
+    save_encoder(args.out, params, meta)
+    print(f"{args.out}: loss {meta['loss_first']:.3f} -> {meta['loss_last']:.3f} in {t_train:.0f}s; place "
+          f"retrieval on {args.val_houses} (top-1 of {settings.batch}): {before:.3f} at random init -> {after:.3f}")
+
+
+if __name__ == "__main__":
+    _main()

@@ -1,0 +1,113 @@
+"""Encoder pretraining (the OVRL stand-in): InfoNCE against a NumPy loop, place pairs in real
+houses, a short real pretraining that lowers its loss, and its weights starting a real agent."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs.tiny import get_config
+from envs.config import AgentConfig
+from envs.geodesic import footprint_boxes, rect_distance
+from envs.scene import generate_house
+from psljax import config_check, encoder_pretrain as ep, experiment, networks, ppo, training
+
+SETTINGS = ep.PretrainSettings(pairs=64, steps=12, batch=32, lr=3e-3, seed=0)
+
+
+def test_info_nce_matches_a_numpy_loop():
+    rng = np.random.default_rng(0)
+    u, v = (rng.normal(size=(6, 5)) for _ in range(2))
+    u, v = u / np.linalg.norm(u, axis=1, keepdims=True), v / np.linalg.norm(v, axis=1, keepdims=True)
+    tau = 0.2
+    total = 0.0
+    for i in range(6):  # row i against every column, and column i against every row
+        row = np.array([u[i] @ v[j] / tau for j in range(6)])
+        col = np.array([u[j] @ v[i] / tau for j in range(6)])
+        total += -(row[i] - np.log(np.sum(np.exp(row)))) - (col[i] - np.log(np.sum(np.exp(col))))
+    got = float(ep.info_nce(jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32), tau))
+    np.testing.assert_allclose(got, total / 12, rtol=1e-5)
+
+
+def test_pairs_are_two_views_of_one_place():
+    scenes = [generate_house(s, num_rooms=2) for s in (0, 1)]
+    agent = AgentConfig()
+    p = ep.sample_pairs(scenes, 200, np.random.default_rng(0), SETTINGS, agent)
+    shift = np.linalg.norm(p["xy_b"] - p["xy_a"], axis=1)
+    assert shift.max() <= SETTINGS.shift_m + 1e-6 and (shift > 0).mean() > 0.5
+    turn = np.degrees(np.abs((p["yaw_b"] - p["yaw_a"] + np.pi) % (2 * np.pi) - np.pi))
+    assert turn.max() <= SETTINGS.turn_deg + 1e-3
+    assert set(np.round(np.degrees(p["pitch"])).tolist()) <= {-agent.tilt_deg, 0.0, agent.tilt_deg}
+    for s, sc in enumerate(scenes):  # both cameras stand where the agent fits
+        boxes, _ = footprint_boxes(sc, agent.height)
+        rows = p["scene"] == s
+        for key in ("xy_a", "xy_b"):
+            assert rect_distance(p[key][rows], boxes).min() > agent.radius + agent.clearance
+
+
+@pytest.fixture(scope="module")
+def pretrained_file(tmp_path_factory):
+    """A real, short pretraining of the tiny recipe's encoder on two real houses, written to disk."""
+    config = get_config()
+    acfg = networks.agent_config(config.agent)
+    scenes = [generate_house(s, num_rooms=2) for s in (0, 1)]
+    poses = ep.sample_pairs(scenes, SETTINGS.pairs, np.random.default_rng(0), SETTINGS)
+    a, b = ep.render_pairs(scenes, poses, image_size=int(config.env.image_size), hfov_deg=float(config.env.hfov_deg),
+                           camera_height=AgentConfig().camera_height, batch=64)
+    params, losses = ep.pretrain(acfg, a, b, SETTINGS, augment_cfg=None, progress=False)
+    path = str(tmp_path_factory.mktemp("enc") / "encoder.npz")
+    ep.save_encoder(path, params, ep.encoder_meta(acfg))
+    return path, params, losses, a
+
+
+def test_pretraining_lowers_the_contrastive_loss(pretrained_file):
+    _, _, losses, _ = pretrained_file
+    assert np.isfinite(losses).all()
+    # 64 pairs, batches of 32: chance is log 32 = 3.47; a few epochs on the same pairs must beat it
+    assert np.mean(losses[-3:]) < np.mean(losses[:3]) - 0.2
+
+
+def test_pretrained_weights_start_the_agents_encoder(pretrained_file, tmp_path):
+    """training.initial_runner puts the file's weights into the encoder and leaves the rest of the
+    random init as it was; the agent's encoder then computes what the pretrained one did."""
+    path, params, _, frames = pretrained_file
+    config = get_config()
+    ex = experiment.build(config, cache_dir=str(tmp_path))
+    trainer = ppo.make_train(config, ex.env, ex.clip_fn)
+    frozen = experiment.frozen_params(ex, config)
+    key = jax.random.key(0)
+    plain = training.initial_runner(trainer, config, key, frozen)
+    config.encoder_init = path
+    started = training.initial_runner(trainer, config, key, frozen)
+    p0, p1 = plain.learner.params["params"], started.learner.params["params"]
+    for name in p0:
+        same = all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(p0[name]), jax.tree.leaves(p1[name])))
+        assert same == (name != "encoder"), name
+    acfg = networks.agent_config(config.agent)
+    enc = networks.observation_encoder(acfg)
+    x = jnp.asarray(frames[:4], jnp.float32)
+    np.testing.assert_allclose(enc.apply({"params": p1["encoder"]}, x),
+                               enc.apply({"params": params["params"]["encoder"]}, x), rtol=1e-6, atol=1e-6)
+
+
+def test_bad_encoder_files_fail_in_the_config_check(pretrained_file, tmp_path):
+    path, _, _, _ = pretrained_file
+    config = get_config()
+    config.encoder_init = str(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="encoder_init file .*missing.npz does not exist"):
+        config_check.validate(config)
+    config = get_config()
+    config.encoder_init = path
+    config.agent.encoder_width = 16
+    with pytest.raises(ValueError, match=r"pretrained for agent.encoder_width = 8, but this agent has 16"):
+        config_check.validate(config)
+    config = get_config()
+    config.encoder_init = path
+    config.agent.kind = "semantic_only"
+    with pytest.raises(ValueError, match="no rgb-only observation encoder"):
+        config_check.validate(config)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    config = get_config()
+    config.encoder_init = str(bad)
+    with pytest.raises(ValueError, match="is not an encoder_pretrain file"):
+        config_check.validate(config)
