@@ -170,7 +170,7 @@ def pretrain(agent_cfg: networks.NetworkConfig, rgb_a, rgb_b, settings: Pretrain
     of `settings.batch` pairs drawn without replacement per epoch; augment_cfg: (jitter, pad) of
     RL's augmentation, None for none."""
     from tqdm import tqdm
-    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion != "late":
+    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion == "early":
         raise ValueError(f"encoder pretraining: agent kind {agent_cfg.kind!r} with goal_fusion "
                          f"{agent_cfg.goal_fusion!r} has no rgb-only observation encoder to pretrain")
     net = PretrainNet(agent_cfg, settings.proj_dim)
@@ -225,7 +225,7 @@ def check_encoder_file(path: str, agent_cfg: networks.NetworkConfig, what: str =
     """The meta of a `save_encoder` file after checking (cheap: no arrays are read) that it is
     whole and fits an agent of architecture agent_cfg; ValueError naming the file and the first
     architecture field that differs."""
-    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion != "late":
+    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion == "early":
         raise ValueError(f"{what} = {path!r}: agent kind {agent_cfg.kind!r} with goal_fusion {agent_cfg.goal_fusion!r} "
                          "has no rgb-only observation encoder to start from it")
     try:

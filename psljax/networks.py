@@ -150,8 +150,10 @@ ENCODER_POOLS = ("gap", "spatial")
 #           departure, after the auxiliary tasks of Ye et al. 2020); the policy never reads it.
 POINTGOALS = ("none", "oracle", "aux")
 # How the goal meets the learnable encoder: "late" (the paper: only through z_G, after the encoder);
-# "early" (departure): the encoder also reads the goal image, stacked on the observation's channels.
-GOAL_FUSIONS = ("late", "early")
+# "early" (departure): the encoder also reads the goal image, stacked on the observation's channels;
+# "siamese" (departure): the same encoder also encodes the goal image alone, and the core reads
+# z_O(goal) and z_O(obs) * z_O(goal) beside the paper's inputs (image goals only, like "early").
+GOAL_FUSIONS = ("late", "early", "siamese")
 # Scale of the frozen CLIP embeddings where the agent reads them:
 #   raw  as the paper: z_S the raw image embedding (world-small: norm about 13, per-dimension RMS
 #        0.8), z_G L2-normalised (RMS 1/sqrt(D), 0.06 for D = 256), so z_G reaches the SPM about
@@ -293,8 +295,8 @@ class NetworkConfig:
 
     @property
     def inputs(self) -> tuple:
-        early = ("goal_rgb",) if self.goal_fusion == "early" else ()
-        return KIND_INPUTS[self.kind] + early + (("pointgoal",) if self.pointgoal != "none" else ())
+        goal_image = ("goal_rgb",) if self.goal_fusion != "late" else ()
+        return KIND_INPUTS[self.kind] + goal_image + (("pointgoal",) if self.pointgoal != "none" else ())
 
 
 def agent_config(cfg) -> NetworkConfig:
@@ -348,19 +350,26 @@ class NavAgent(nn.Module):
         cond = goal if c.encoder_film else None  # what the learnable encoder is conditioned on
         frames = None  # what the learnable encoder reads; early fusion: (T*B, H, W, 6), rgb then goal image
         if c.kind in OBSERVATION_ENCODER_KINDS:
-            frames = flat(obs["rgb"]) if c.goal_fusion == "late" else jnp.concatenate(
-                [flat(obs["rgb"]), flat(obs["goal_rgb"])], -1)
+            frames = jnp.concatenate([flat(obs["rgb"]), flat(obs["goal_rgb"])], -1) if c.goal_fusion == "early" \
+                else flat(obs["rgb"])
+            encoder = self._encoder("encoder")
+            z_o = encoder(frames, cond)
+            if c.goal_fusion == "siamese":  # one encoder, shared weights: does the view look like the goal's?
+                z_og = encoder(flat(obs["goal_rgb"]), cond)
+                siamese = [z_og, z_o * z_og]
         if c.kind == "psl":
             spm_in = [z_s, goal, z_s * goal] if c.spm_product else [z_s, goal]
             z_sp = MLP(c.spm_hidden, c.spm_out, name="spm")(jnp.concatenate(spm_in, -1))
-            feats = [z_sp, self._encoder("encoder")(frames, cond)]
+            feats = [z_sp, z_o]
         elif c.kind == "zson":
-            feats = [self._encoder("encoder")(frames, cond), goal]
+            feats = [z_o, goal]
         elif c.kind == "semantic_only":
             feats = [z_s, goal]
         else:
             feats = [self._encoder("encoder")(sobel(flat(obs["rgb"]))),
                      self._encoder("goal_encoder")(sobel(flat(obs["goal_rgb"])))]
+        if c.goal_fusion == "siamese":
+            feats.extend(siamese)
         if c.goal_cosine:  # the frozen VLM's view-matching cue (std about 0.3 over one house's goal views)
             feats.append(jnp.sum(l2_normalize(z_s) * l2_normalize(goal), -1, keepdims=True))
         if c.pointgoal == "oracle":

@@ -125,6 +125,29 @@ def test_early_fusion_stacks_the_goal_image_on_the_observation(kind):
         networks.NetworkConfig(goal_fusion="mid")
 
 
+@pytest.mark.parametrize("kind", ["psl", "zson"])
+def test_siamese_fusion_encodes_the_goal_image_with_the_same_encoder(kind):
+    """agent.goal_fusion = 'siamese': no second encoder (the goal image goes through the very
+    params of the observation's), the core reads 2 x embed_dim more inputs, z_O(goal) and
+    z_O(obs) * z_O(goal), and the goal image moves the outputs."""
+    cfg = networks.NetworkConfig(kind=kind, core="gru", goal_fusion="siamese", **SMALL)
+    late_cfg = dataclasses.replace(cfg, goal_fusion="late")
+    assert "goal_rgb" in cfg.inputs and "goal_rgb" not in late_cfg.inputs
+    init = jax.jit(networks.init_params, static_argnums=0)
+    agent, late = networks.NavAgent(cfg), networks.NavAgent(late_cfg)
+    obs = make_obs(cfg, jax.random.key(5))
+    params = init(agent, jax.random.key(0), obs, agent.initial_carry(B))
+    late_params = init(late, jax.random.key(0), make_obs(late_cfg, jax.random.key(5)), late.initial_carry(B))
+    assert jax.tree.structure(params["params"]["encoder"]) == jax.tree.structure(late_params["params"]["encoder"])
+    assert sorted(params["params"]) == sorted(late_params["params"])
+    width = lambda p: sum(x.shape[0] for x in jax.tree.leaves(p["params"]["core"]) if x.ndim == 2)  # noqa: E731
+    assert width(params) - width(late_params) == 3 * 2 * SMALL["embed_dim"]  # a GRU's 3 input kernels
+    apply = jax.jit(agent.apply)
+    base = apply(params, obs, agent.initial_carry(B))[1]
+    moved = apply(params, dict(obs, goal_rgb=obs["goal_rgb"][:, ::-1]), agent.initial_carry(B))[1]
+    assert not np.allclose(moved, base, atol=1e-6)
+
+
 @pytest.mark.parametrize("pointgoal", networks.POINTGOALS)
 def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
     """'oracle': the policy moves with obs['pointgoal']; 'aux': it does not, and a linear head on
