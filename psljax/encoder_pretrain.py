@@ -170,9 +170,7 @@ def pretrain(agent_cfg: networks.NetworkConfig, rgb_a, rgb_b, settings: Pretrain
     of `settings.batch` pairs drawn without replacement per epoch; augment_cfg: (jitter, pad) of
     RL's augmentation, None for none."""
     from tqdm import tqdm
-    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion == "early":
-        raise ValueError(f"encoder pretraining: agent kind {agent_cfg.kind!r} with goal_fusion "
-                         f"{agent_cfg.goal_fusion!r} has no rgb-only observation encoder to pretrain")
+    check_encodable(agent_cfg, "encoder pretraining")
     net = PretrainNet(agent_cfg, settings.proj_dim)
     key = jax.random.key(settings.seed)
     key, k_init = jax.random.split(key)
@@ -209,6 +207,14 @@ def pretrain(agent_cfg: networks.NetworkConfig, rgb_a, rgb_b, settings: Pretrain
     return params, losses
 
 
+def check_encodable(agent_cfg: networks.NetworkConfig, where: str) -> None:
+    """ValueError naming `where` unless the agent has an observation encoder that reads rgb alone
+    (kinds psl and zson, goal_fusion other than 'early', whose stem reads 6 channels)."""
+    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion == "early":
+        raise ValueError(f"{where}: agent kind {agent_cfg.kind!r} with goal_fusion {agent_cfg.goal_fusion!r} "
+                         "has no rgb-only observation encoder")
+
+
 def encoder_meta(agent_cfg: networks.NetworkConfig) -> dict:
     """The architecture fields a file's weights fit."""
     return {f: getattr(agent_cfg, f) for f in ENCODER_FIELDS}
@@ -225,9 +231,7 @@ def check_encoder_file(path: str, agent_cfg: networks.NetworkConfig, what: str =
     """The meta of a `save_encoder` file after checking (cheap: no arrays are read) that it is
     whole and fits an agent of architecture agent_cfg; ValueError naming the file and the first
     architecture field that differs."""
-    if agent_cfg.kind not in networks.OBSERVATION_ENCODER_KINDS or agent_cfg.goal_fusion == "early":
-        raise ValueError(f"{what} = {path!r}: agent kind {agent_cfg.kind!r} with goal_fusion {agent_cfg.goal_fusion!r} "
-                         "has no rgb-only observation encoder to start from it")
+    check_encodable(agent_cfg, f"{what} = {path!r}")
     try:
         with np.load(path, allow_pickle=False) as f:
             meta = json.loads(str(f["__meta__"]))
