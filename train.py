@@ -52,7 +52,7 @@ def resolve_config(args, config, overrides) -> tuple[ConfigDict, str]:
     if args.resume:
         config = config_check.load_run_config(args.resume)
         config.update_from_flattened_dict(overrides)
-        config_check.validate(config)
+        config_check.validate(config, resumed=True)
         config.lock()
         return config, args.resume
     config_check.validate(config)

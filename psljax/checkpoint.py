@@ -14,6 +14,8 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from psljax import config_check
+
 # Config sections whose change makes a checkpoint unusable (architecture, batch layout, world).
 BINDING_KEYS = ("agent", "clip", "env", "store", "ppo.num_envs", "ppo.rollout_len")
 
@@ -130,7 +132,7 @@ def read_meta(run_dir: str, step: int | None = None) -> tuple[int, dict]:
 def check_compatible(run_dir: str, wanted_config: dict, step: int | None = None) -> int:
     """Raise ValueError listing the binding config fields that differ from the checkpoint's; the step."""
     step, saved = read_meta(run_dir, step)
-    diffs = config_mismatch(saved, wanted_config)
+    diffs = config_mismatch(config_check.with_added_keys(saved)[0], wanted_config)
     if diffs:
         raise ValueError(f"checkpoint {run_dir} step {step} does not match this config: " + "; ".join(diffs))
     return step

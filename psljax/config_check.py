@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from typing import Any, Callable, NamedTuple
 
 from ml_collections import ConfigDict
@@ -119,9 +120,11 @@ def parse_houses(spec: str) -> list[int]:
                      f"e.g. 'train:4'")
 
 
-def validate(config) -> None:
+def validate(config, *, resumed: bool = False) -> None:
     """Raise ValueError naming the first config key whose value is missing, unknown or out of
-    range (SCHEMA), or that contradicts another key. Cheap: builds nothing."""
+    range (SCHEMA), or that contradicts another key. Cheap: builds nothing. resumed: the run
+    continues from its checkpoint, so its encoder_init file (read at a run's start only) is not
+    checked."""
     from psljax.networks import agent_config
 
     values = flat_items(config)
@@ -142,7 +145,7 @@ def validate(config) -> None:
                          f"= {views} (the candidate views per goal)")
     parse_houses(env.houses)
     agent = agent_config(config.agent)
-    if config.encoder_init:  # reads the file's meta only: the architecture it fits
+    if config.encoder_init and not resumed:  # reads the file's meta only: the architecture it fits
         from psljax.encoder_pretrain import check_encoder_file
         check_encoder_file(config.encoder_init, agent)
     if "goal_rgb" in agent.inputs and not env.goal_rgb:
@@ -150,9 +153,31 @@ def validate(config) -> None:
                          "reads the goal image; set --config.env.goal_rgb=true")
 
 
+# Keys added to the recipes after runs were made, each with the value that reproduces what runs
+# made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
+ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": ""}
+
+
+def with_added_keys(data: dict) -> tuple[dict, list[str]]:
+    """(a copy of the nested config dict `data` with each absent ADDED_KEYS entry set, the dotted
+    keys set)."""
+    data = json.loads(json.dumps(data))
+    added = []
+    for dotted, value in ADDED_KEYS.items():
+        *parents, leaf = dotted.split(".")
+        node = data
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf not in node:
+            node[leaf] = value
+            added.append(dotted)
+    return data, added
+
+
 def load_run_config(run_dir: str) -> ConfigDict:
-    """The ConfigDict of `<run_dir>/config.json`; one-line errors for a folder that is not a run
-    and for a config.json that is not JSON."""
+    """The ConfigDict of `<run_dir>/config.json`, keys added since the run was made filled in with
+    their old behaviour (ADDED_KEYS; a note names them); one-line errors for a folder that is not
+    a run and for a config.json that is not JSON."""
     path = os.path.join(run_dir, "config.json")
     try:
         with open(path) as f:
@@ -164,4 +189,8 @@ def load_run_config(run_dir: str) -> ConfigDict:
                          f"with each checkpoint (checkpoints/<step>/meta)") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object of config sections, got a {type(data).__name__}")
+    data, added = with_added_keys(data)
+    if added:
+        print(f"{path} predates the config keys {', '.join(added)}: read as "
+              + ", ".join(f"{k} = {ADDED_KEYS[k]!r}" for k in added), file=sys.stderr)
     return ConfigDict(data)

@@ -39,7 +39,7 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     from psljax import checkpoint, config_check, experiment, ppo, run_log, support_bank
     from psljax.run_log import RunLog
 
-    config_check.validate(config)
+    config_check.validate(config, resumed=resume)
     ppo.check_config(config, jax.device_count())
     config_json = config.to_json(indent=1)
     if resume:

@@ -29,9 +29,10 @@ def params_of(runner):
     return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(runner.learner.params))]
 
 
-def test_resume_continues_exactly(tmp_path, cache_dir):
+def test_resume_continues_exactly(tmp_path, cache_dir, capsys):
     """4 updates straight == 2 updates, then --resume for 2 more (identical parameters, counters,
-    and checkpoints written where the config says)."""
+    and checkpoints written where the config says). The resumed config.json lacks the keys added
+    after runs were made (config_check.ADDED_KEYS), as an older run's does."""
     config = get_config()
     per_update = config.ppo.num_envs * config.ppo.rollout_len
     config.total_steps = 4 * per_update
@@ -40,9 +41,14 @@ def test_resume_continues_exactly(tmp_path, cache_dir):
     config = get_config()
     config.total_steps = 2 * per_update
     training.train(config, str(tmp_path / "split"), cache_dir=cache_dir, progress=False)
+    older = json.load(open(tmp_path / "split" / "config.json"))
+    del older["encoder_init"], older["agent"]["goal_fusion"]
+    json.dump(older, open(tmp_path / "split" / "config.json", "w"))
     cfg, run_dir = train.resolve_config(*train.parse_args(["--resume", str(tmp_path / "split"),
                                                            f"--config.total_steps={4 * per_update}",
                                                            "--no-progress", f"--cache-dir={cache_dir}"]))
+    assert "predates the config keys agent.goal_fusion, encoder_init" in capsys.readouterr().err
+    assert (cfg.agent.goal_fusion, cfg.encoder_init) == ("late", "")
     resumed, last = training.train(cfg, run_dir, resume=True, cache_dir=cache_dir, progress=False)
 
     assert int(resumed.learner.update_step) == int(straight.learner.update_step) == 4
@@ -60,6 +66,22 @@ def test_resume_continues_exactly(tmp_path, cache_dir):
     shapes = checkpoint.manager(str(tmp_path / "split"), 1).restore(
         2, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]["shapes"]
     assert any("agent_xy" in k for k in shapes) and not any("obs" in k for k in shapes)
+
+
+def test_added_keys_fill_only_what_is_absent():
+    """with_added_keys sets an absent added key to its old behaviour, keeps one that is present,
+    and creates no section the config lacks; validate reads the encoder_init file at a run's
+    start only."""
+    from psljax import config_check
+    filled, added = config_check.with_added_keys({"agent": {"kind": "psl"}, "encoder_init": "x.npz"})
+    assert filled == {"agent": {"kind": "psl", "goal_fusion": "late"}, "encoder_init": "x.npz"}
+    assert added == ["agent.goal_fusion"]
+    assert config_check.with_added_keys({}) == ({"encoder_init": ""}, ["encoder_init"])
+    config = get_config()
+    config.encoder_init = "/nonexistent/encoder.npz"
+    with pytest.raises(ValueError, match="encoder_init"):
+        config_check.validate(config)
+    config_check.validate(config, resumed=True)
 
 
 def test_bad_resumes_change_nothing(tmp_path, cache_dir):
