@@ -21,6 +21,8 @@ def base_config() -> ConfigDict:
     # The learnable encoder's starting weights: a `python -m psljax.encoder_pretrain` file (the part
     # OVRL plays in the paper; ours is contrastive, a departure), or "" for a random start.
     c.encoder_init = ""
+    # Departure: the learnable encoder keeps its starting weights (no gradient, no weight decay).
+    c.encoder_frozen = False
 
     c.agent = ConfigDict(dict(
         kind="psl",                        # psl | zson | semantic_only | layout_only

@@ -69,6 +69,7 @@ POSITIVE = integer(1)
 SCHEMA: dict[str, Rule] = {
     "name": NAME, "seed": integer(0), "total_steps": POSITIVE, "distributed": BOOL,
     "encoder_init": TEXT,  # its file: encoder_pretrain.load_encoder
+    "encoder_frozen": BOOL,
     **{f"agent.{k}": POSITIVE for k in ("encoder_width", "encoder_groups", "encoder_size", "embed_dim", "spm_out",
                                         "action_embed", "core_hidden", "core_layers")},
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
@@ -125,7 +126,7 @@ def validate(config, *, resumed: bool = False) -> None:
     range (SCHEMA), or that contradicts another key. Cheap: builds nothing. resumed: the run
     continues from its checkpoint, so its encoder_init file (read at a run's start only) is not
     checked."""
-    from psljax.networks import agent_config
+    from psljax.networks import OBSERVATION_ENCODER_KINDS, agent_config
 
     values = flat_items(config)
     unknown = sorted(set(values) - set(SCHEMA))
@@ -148,6 +149,9 @@ def validate(config, *, resumed: bool = False) -> None:
     if config.encoder_init and not resumed:  # reads the file's meta only: the architecture it fits
         from psljax.encoder_pretrain import check_encoder_file
         check_encoder_file(config.encoder_init, agent)
+    if config.encoder_frozen and agent.kind not in OBSERVATION_ENCODER_KINDS:
+        raise ValueError(f"encoder_frozen = True: agent.kind = {agent.kind!r} has no learnable observation "
+                         f"encoder to freeze (kinds {OBSERVATION_ENCODER_KINDS} have one)")
     if "goal_rgb" in agent.inputs and not env.goal_rgb:
         raise ValueError(f"env.goal_rgb = False: this agent (kind {agent.kind!r}, goal_fusion {agent.goal_fusion!r}) "
                          "reads the goal image; set --config.env.goal_rgb=true")
@@ -155,7 +159,7 @@ def validate(config, *, resumed: bool = False) -> None:
 
 # Keys added to the recipes after runs were made, each with the value that reproduces what runs
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
-ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": ""}
+ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False}
 
 
 def with_added_keys(data: dict) -> tuple[dict, list[str]]:

@@ -110,11 +110,27 @@ def minibatch_indices(key, num_envs: int, num_minibatches: int, num_shards: int)
     return jnp.swapaxes(idx, 0, 1).reshape(num_minibatches, -1)
 
 
-def make_optimizer(ppo) -> optax.GradientTransformation:
-    """Global-norm clip, L2 weight decay added to the gradient, Adam (torch.optim.Adam semantics)."""
+def trainable(params, encoder_frozen: bool):
+    """A tree of bools shaped like params ({'params': ...} of a NavAgent): False on the learnable
+    encoder's leaves ('encoder') when encoder_frozen, True elsewhere."""
+    return {"params": {name: jax.tree.map(lambda _: not (encoder_frozen and name == "encoder"), sub)
+                       for name, sub in params["params"].items()}}
+
+
+def freeze(params, encoder_frozen: bool):
+    """params with no gradient into the encoder when encoder_frozen (its gradient is then 0, and
+    Adam's update of it 0)."""
+    if not encoder_frozen:
+        return params
+    return {"params": dict(params["params"], encoder=jax.lax.stop_gradient(params["params"]["encoder"]))}
+
+
+def make_optimizer(ppo, encoder_frozen: bool = False) -> optax.GradientTransformation:
+    """Global-norm clip, L2 weight decay added to the gradient (not to a frozen encoder), Adam
+    (torch.optim.Adam semantics)."""
     return optax.chain(
         optax.clip_by_global_norm(ppo.max_grad_norm),
-        optax.add_decayed_weights(ppo.weight_decay),
+        optax.add_decayed_weights(ppo.weight_decay, mask=lambda params: trainable(params, encoder_frozen)),
         optax.scale_by_adam(eps=ppo.adam_eps),
         optax.scale(-ppo.lr),
     )
@@ -242,7 +258,8 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     aug = config.augment
     policy = policy_lib.make_policy(acfg, clip_fn, augment=aug if aug.enabled else None)
     agent = policy.agent
-    tx = make_optimizer(p)
+    encoder_frozen = bool(config.encoder_frozen)
+    tx = make_optimizer(p, encoder_frozen)
     steps_per_update = n * p.rollout_len
     num_updates = max(1, int(config.total_steps) // steps_per_update)
 
@@ -309,7 +326,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
 
     def loss_fn(params, carry0, mb: Transition, adv, target):
         x = policy.inputs(mb.obs, mb.aug_key)
-        (_, logits, value), sown = agent.apply(params, x, carry0, mutable=["intermediates"])
+        (_, logits, value), sown = agent.apply(freeze(params, encoder_frozen), x, carry0, mutable=["intermediates"])
         loss, aux = ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, p.clip_eps,
                              p.value_coef, p.entropy_coef, p.clip_value_loss)
         if acfg.pointgoal == "aux":

@@ -111,3 +111,29 @@ def test_bad_encoder_files_fail_in_the_config_check(pretrained_file, tmp_path):
     config.encoder_init = str(bad)
     with pytest.raises(ValueError, match="is not an encoder_pretrain file"):
         config_check.validate(config)
+
+
+def test_a_frozen_encoder_keeps_its_pretrained_weights(pretrained_file, tmp_path):
+    """With encoder_frozen, two real PPO updates leave the encoder's weights exactly as the file
+    gave them (no gradient, no weight decay) and move the rest of the agent."""
+    path, params, _, _ = pretrained_file
+    config = get_config()
+    config.encoder_init, config.encoder_frozen = path, True
+    config.total_steps = 2 * config.ppo.num_envs * config.ppo.rollout_len
+    runner, _ = training.train(config, str(tmp_path / "run"), cache_dir=str(tmp_path), progress=False)
+    trained = jax.device_get(runner.learner.params["params"])
+    for a, b in zip(jax.tree.leaves(trained["encoder"]), jax.tree.leaves(params["params"]["encoder"])):
+        np.testing.assert_array_equal(a, b)
+    config = get_config()
+    ex = experiment.build(config, cache_dir=str(tmp_path))
+    start = ppo.make_train(config, ex.env, ex.clip_fn).init(jax.random.key(config.seed), experiment.frozen_params(ex, config))
+    moved = [not np.array_equal(a, b) for name in trained if name != "encoder"
+             for a, b in zip(jax.tree.leaves(trained[name]), jax.tree.leaves(start.learner.params["params"][name]))]
+    assert moved and all(moved)
+
+
+def test_freezing_needs_an_observation_encoder():
+    config = get_config()
+    config.encoder_frozen, config.agent.kind = True, "semantic_only"
+    with pytest.raises(ValueError, match="encoder_frozen = True: agent.kind = 'semantic_only' has no learnable"):
+        config_check.validate(config)
