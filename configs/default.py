@@ -6,16 +6,17 @@ goal views are rendered at its native 64 px), 16 envs; short episodes with near 
 learning shows in the logs. `--config.clip.name=RN50 --config.clip.pretrained=openai` (or a
 checkpoint path) switches to open_clip weights.
 
-It learns visibly but cannot reach the issue 9 target in its budget. With its one departure, the
-auxiliary goal-position loss (`agent.pointgoal=aux`: a training-only head predicts where the goal
-is; the policy never reads it), and time-limit steps treated as terminal (habitat-baselines), it
-reaches 12.0 % ImageNav success on 200 val episodes (10 held-out 2-room houses, goals 1-3 m away;
-3 training seeds, 95 % interval 8.2-16.2; a rerun of the same seeds gave 11.0 %, 6.3-16.0, and
-13.7 %, 10.9-16.4, on eval.py's default 500 episodes in 20 val houses, and 14.3 %, 11.8-16.9,
-on them after the tenth session's world fixes), and
-its training success climbs to 10-20 % in the last 30k steps. Without the loss: 5.5 % (3.0-8.5).
-Random policy 3.0 %, forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind
-this.
+It learns visibly but cannot reach the issue 9 target in its budget. Its departures: the
+learnable encoder starts from a shipped pretrained file and stays frozen (`encoder_init`,
+`encoder_frozen`; pretrained by `psljax.encoder_pretrain` on place pairs in 512 training houses,
+where PSL starts from OVRL), the auxiliary goal-position loss (`agent.pointgoal=aux`: a
+training-only head predicts where the goal is; the policy never reads it), and time-limit steps
+treated as terminal (habitat-baselines). A frozen encoder needs no backward pass, so the 12-minute
+budget holds 245,760 steps (9 min 25 s alone on 2 AMD EPYC cores). On eval.py's default 500 val
+episodes (20 held-out 2-room houses, goals 1-3 m away) it reaches ImageNav success 21.8 % over
+3 training seeds (95 % interval 19.4-24.4; seeds 21.4, 21.7, 22.4), against 14.1 % (11.8-16.6)
+for the earlier default (encoder trained from a random start, 150k steps); random policy 2.9 %,
+forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind this.
 """
 from configs.base import base_config
 
@@ -23,7 +24,9 @@ from configs.base import base_config
 def get_config():
     c = base_config()
     c.name = "default"
-    c.total_steps = 150_000
+    c.total_steps = 245_760                # 480 updates: about 12 minutes on 2 cores with the frozen encoder
+    c.encoder_init = "pretrained/encoder-default/encoder.npz"   # psljax.encoder_pretrain, train:512 houses
+    c.encoder_frozen = True
     c.agent.update(encoder="resnet9", encoder_width=8, encoder_groups=4, encoder_size=32,
                    spm_hidden=(128,), spm_out=128, core_hidden=128, core_layers=1, pointgoal="aux")
     c.clip.update(name="psljax/world-small", pretrained=None)

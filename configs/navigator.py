@@ -12,6 +12,7 @@ from configs.default import get_config as default_config
 
 def get_config():
     c = default_config()
+    c.encoder_init, c.encoder_frozen = "", False   # the default's pretrained encoder fits its architecture only
     c.name = "navigator"
     c.total_steps = 500_000_000            # stopped by time: chained runs resume from the last checkpoint
     c.agent.update(encoder_size=64, encoder_width=16, spm_hidden=(256,), spm_out=256, core_hidden=256)

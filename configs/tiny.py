@@ -6,6 +6,7 @@ from configs.default import get_config as default_config
 
 def get_config():
     c = default_config()
+    c.encoder_init, c.encoder_frozen = "", False   # the default's pretrained encoder fits its architecture only
     c.name = "tiny"
     c.total_steps = 1024
     c.agent.update(encoder_width=8, encoder_groups=4, encoder_size=16, spm_hidden=(32,), spm_out=32,

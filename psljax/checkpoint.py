@@ -120,19 +120,20 @@ def latest_step(run_dir: str) -> int | None:
 
 
 def read_meta(run_dir: str, step: int | None = None) -> tuple[int, dict]:
-    """(step, saved config dict) of checkpoint `step` (default: the latest); FileNotFoundError if none."""
+    """(step, saved config dict) of checkpoint `step` (default: the latest), keys added since it was
+    written filled in with their old behaviour (config_check.with_added_keys); FileNotFoundError if none."""
     mngr = manager(run_dir, keep=1_000_000)
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{run_dir}: no checkpoint under {os.path.join(run_dir, 'checkpoints')}")
     meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-    return step, meta["config"]
+    return step, config_check.with_added_keys(meta["config"])[0]
 
 
 def check_compatible(run_dir: str, wanted_config: dict, step: int | None = None) -> int:
     """Raise ValueError listing the binding config fields that differ from the checkpoint's; the step."""
     step, saved = read_meta(run_dir, step)
-    diffs = config_mismatch(config_check.with_added_keys(saved)[0], wanted_config)
+    diffs = config_mismatch(saved, wanted_config)
     if diffs:
         raise ValueError(f"checkpoint {run_dir} step {step} does not match this config: " + "; ".join(diffs))
     return step

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from psljax import augment as augment_lib
-from psljax import categorical, networks
+from psljax import categorical, config_check, networks
 from psljax.config_check import load_run_config
 
 
@@ -188,11 +188,12 @@ def load_policy(run_dir: str, step="latest", clip=None) -> RunPolicy:
     config = run_config(run_dir)
     mngr = checkpoint.manager(run_dir, keep=1_000_000)
     meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-    diffs = checkpoint.config_mismatch(meta["config"], config.to_dict())
+    saved = config_check.with_added_keys(meta["config"])[0]
+    diffs = checkpoint.config_mismatch(saved, config.to_dict())
     if diffs:
         raise ValueError(f"{run_dir} checkpoint {step} was written by another architecture than config.json: "
                          + "; ".join(diffs))
-    config = ConfigDict(meta["config"])
+    config = ConfigDict(saved)
     acfg = networks.agent_config(config.agent)
     c = config.clip
     clip = clip if clip is not None else _load_vlm(c.name, c.pretrained, int(c.seed), str(c.dtype))

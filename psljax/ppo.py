@@ -130,7 +130,7 @@ def make_optimizer(ppo, encoder_frozen: bool = False) -> optax.GradientTransform
     (torch.optim.Adam semantics)."""
     return optax.chain(
         optax.clip_by_global_norm(ppo.max_grad_norm),
-        optax.add_decayed_weights(ppo.weight_decay, mask=lambda params: trainable(params, encoder_frozen)),
+        optax.add_decayed_weights(ppo.weight_decay, mask=(lambda params: trainable(params, True)) if encoder_frozen else None),
         optax.scale_by_adam(eps=ppo.adam_eps),
         optax.scale(-ppo.lr),
     )

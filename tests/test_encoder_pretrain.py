@@ -137,3 +137,31 @@ def test_freezing_needs_an_observation_encoder():
     config.encoder_frozen, config.agent.kind = True, "semantic_only"
     with pytest.raises(ValueError, match="encoder_frozen = True: agent.kind = 'semantic_only' has no learnable"):
         config_check.validate(config)
+
+
+def test_the_shipped_default_encoder_tells_unseen_places_apart():
+    """configs/default.py starts from pretrained/encoder-default/encoder.npz: it fits the default's
+    agent, and on view pairs of held-out val houses its z_O finds a view's partner among 128
+    far more often than a random init does (measured: about 85 % against 18 %)."""
+    from configs.default import get_config as default_config
+    from envs.config import GOAL_VIEW_HFOV_DEG
+    config = default_config()
+    config_check.validate(config)
+    acfg = networks.agent_config(config.agent)
+    encoder = ep.load_encoder(config.encoder_init, acfg)
+    scenes = [experiment.make_house(config, s) for s in config_check.parse_houses("val:8")]
+    poses = ep.sample_pairs(scenes, 256, np.random.default_rng(1), ep.PretrainSettings(), AgentConfig())
+    a, _ = ep.render_pairs(scenes, poses, image_size=int(config.env.image_size), hfov_deg=float(config.env.hfov_deg),
+                           camera_height=AgentConfig().camera_height, batch=256)
+    _, b = ep.render_pairs(scenes, poses, image_size=int(config.env.image_size), hfov_deg=GOAL_VIEW_HFOV_DEG,
+                           camera_height=AgentConfig().camera_height, batch=256)
+    enc = networks.observation_encoder(acfg)
+    random_init = enc.init(jax.random.key(0), jnp.asarray(a[:2], jnp.float32))["params"]
+    hits = {}
+    for name, params in (("random", random_init), ("shipped", encoder)):
+        za = enc.apply({"params": params}, jnp.asarray(a, jnp.float32))
+        zb = enc.apply({"params": params}, jnp.asarray(b, jnp.float32))
+        za, zb = (z / jnp.linalg.norm(z, axis=-1, keepdims=True) for z in (za, zb))
+        hits[name] = np.mean([float(jnp.mean(jnp.argmax(za[s:s + 128] @ zb[s:s + 128].T, -1) == jnp.arange(128)))
+                              for s in (0, 128)])
+    assert hits["shipped"] > 0.6 and hits["shipped"] > hits["random"] + 0.3, hits
