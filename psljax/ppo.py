@@ -110,11 +110,10 @@ def minibatch_indices(key, num_envs: int, num_minibatches: int, num_shards: int)
     return jnp.swapaxes(idx, 0, 1).reshape(num_minibatches, -1)
 
 
-def trainable(params, encoder_frozen: bool):
+def trainable(params):
     """A tree of bools shaped like params ({'params': ...} of a NavAgent): False on the learnable
-    encoder's leaves ('encoder') when encoder_frozen, True elsewhere."""
-    return {"params": {name: jax.tree.map(lambda _: not (encoder_frozen and name == "encoder"), sub)
-                       for name, sub in params["params"].items()}}
+    encoder's leaves ('encoder'), True elsewhere (the weight-decay mask of a frozen encoder)."""
+    return {"params": {name: jax.tree.map(lambda _: name != "encoder", sub) for name, sub in params["params"].items()}}
 
 
 def freeze(params, encoder_frozen: bool):
@@ -130,7 +129,7 @@ def make_optimizer(ppo, encoder_frozen: bool = False) -> optax.GradientTransform
     (torch.optim.Adam semantics)."""
     return optax.chain(
         optax.clip_by_global_norm(ppo.max_grad_norm),
-        optax.add_decayed_weights(ppo.weight_decay, mask=(lambda params: trainable(params, True)) if encoder_frozen else None),
+        optax.add_decayed_weights(ppo.weight_decay, mask=trainable if encoder_frozen else None),
         optax.scale_by_adam(eps=ppo.adam_eps),
         optax.scale(-ppo.lr),
     )
