@@ -78,9 +78,9 @@ def main(argv=None) -> dict:
     collect_s = _best(lambda: jax.block_until_ready(collect(actors, jax.random.key(5))), args.repeats)
     clip_s = 0.0
     if frozen is not None:
-        frames_rgb = jax.numpy.zeros((n,) + tuple(env_state.obs["rgb"].shape[1:]), jax.numpy.float32)
-        clip_scan = jax.jit(lambda f: jax.lax.scan(lambda c, _: (c, ex.clip_fn(frozen, f + c)), 0.0, None,
-                                                   length=t_len)[1])
+        # A different batch of frames each step: on one constant batch XLA hoists the tower out of the loop.
+        frames_rgb = jax.random.uniform(jax.random.key(6), (t_len, n) + tuple(env_state.obs["rgb"].shape[1:]))
+        clip_scan = jax.jit(lambda f: jax.lax.scan(lambda c, x: (c, ex.clip_fn(frozen, x)), 0.0, f)[1])
         jax.block_until_ready(clip_scan(frames_rgb))
         clip_s = _best(lambda: jax.block_until_ready(clip_scan(frames_rgb)), args.repeats)
     per_update = train_s / config.ppo.updates_per_chunk
@@ -89,7 +89,7 @@ def main(argv=None) -> dict:
              "ppo_epochs_s": max(per_update - collect_s, 0.0)}
     print("one update, seconds: " + ", ".join(f"{k[:-2]} {v:.4f} ({100 * v / per_update:.0f} %)" for k, v in parts.items())
           + f"; slowest: {max(parts, key=parts.get)[:-2]}")
-    out = {"config": args.config, "name": config.name, "device": str(jax.devices()[0].device_kind),
+    out = {"name": config.name, "device": str(jax.devices()[0].device_kind),
            "num_devices": jax.device_count(), "num_envs": n, "image_size": config.env.image_size,
            "agent": config.agent.kind, "encoder": config.agent.encoder, "clip": config.clip.name,
            "compile_s": round(compile_s, 1), "train_frames_per_s": round(frames / train_s, 1),

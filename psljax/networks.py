@@ -322,7 +322,10 @@ class NavAgent(nn.Module):
     """Actor-critic navigation agent.
 
     __call__(obs, carry) with obs a dict of (T, B, ...) arrays:
-      rgb (T, B, H, W, 3) in [0, 1]     (psl, zson, layout_only)
+      rgb (T, B, H, W, 3) in [0, 1]     (psl, zson, layout_only; the encoder's output z_o (T*B,
+        embed_dim) is sown as intermediates['z_o'] when that collection is mutable)
+      z_o (T, B, embed_dim) in place of rgb (psl, zson): that output, stored by a rollout whose
+        encoder is frozen; the encoder is then not run
       z_s (T, B, D) frozen CLIP embedding of rgb   (psl, semantic_only)
       goal (T, B, D) CLIP goal embedding           (psl, zson, semantic_only)
       goal_rgb (T, B, H, W, 3) goal image          (layout_only, goal_fusion 'early')
@@ -348,12 +351,15 @@ class NavAgent(nn.Module):
         goal = scale(flat(obs["goal"])) if "goal" in c.inputs else None
         z_s = scale(flat(obs["z_s"])) if "z_s" in c.inputs else None
         cond = goal if c.encoder_film else None  # what the learnable encoder is conditioned on
-        frames = None  # what the learnable encoder reads; early fusion: (T*B, H, W, 6), rgb then goal image
         if c.kind in OBSERVATION_ENCODER_KINDS:
-            frames = jnp.concatenate([flat(obs["rgb"]), flat(obs["goal_rgb"])], -1) if c.goal_fusion == "early" \
-                else flat(obs["rgb"])
             encoder = self._encoder("encoder")
-            z_o = encoder(frames, cond)
+            if "z_o" in obs:  # a frozen encoder's output, stored by the rollout (`policy.make_policy`)
+                z_o = flat(obs["z_o"])
+            else:
+                frames = jnp.concatenate([flat(obs["rgb"]), flat(obs["goal_rgb"])], -1) \
+                    if c.goal_fusion == "early" else flat(obs["rgb"])
+                z_o = encoder(frames, cond)
+                self.sow("intermediates", "z_o", z_o)
             if c.goal_fusion == "siamese":  # one encoder, shared weights: does the view look like the goal's?
                 z_og = encoder(flat(obs["goal_rgb"]), cond)
                 siamese = [z_og, z_o * z_og]

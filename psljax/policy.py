@@ -63,14 +63,17 @@ def to_float(frames):
     return frames.astype(jnp.float32) / 255.0 if frames.dtype == jnp.uint8 else frames.astype(jnp.float32)
 
 
-def make_policy(agent_cfg: networks.NetworkConfig, clip_fn: Callable | None = None, augment=None) -> Policy:
+def make_policy(agent_cfg: networks.NetworkConfig, clip_fn: Callable | None = None, augment=None,
+                store_z_o: bool = False) -> Policy:
     """The NavAgent of `agent_cfg` as a Policy (module docstring); params = (agent params, frozen
     CLIP image params or None).
 
     clip_fn(frozen, rgb (B, H, W, 3) in [0, 1]) -> (B, D): the frozen CLIP image tower, for kinds
     that read z_s. augment: settings with `jitter` and `pad` (`psljax.augment`), applied to rgb
     where an aug_key is given (training); None: never. Actions: sampled from the categorical
-    over the logits, or its argmax when deterministic.
+    over the logits, or its argmax when deterministic. store_z_o: `act` stores the learnable
+    encoder's output z_o (B, embed_dim) in place of the frame, and `inputs` hands it on, so a
+    learner whose encoder is frozen (`encoder_frozen`) never runs the encoder again.
     """
     if "z_s" in agent_cfg.inputs and clip_fn is None:
         raise ValueError(f"agent.kind = {agent_cfg.kind!r} reads the CLIP observation embedding z_s: "
@@ -90,11 +93,11 @@ def make_policy(agent_cfg: networks.NetworkConfig, clip_fn: Callable | None = No
 
     def inputs(obs, aug_key=None) -> dict:
         x = {"prev_action": obs["prev_action"], "first": obs["first"]}
-        x.update({k: obs[k] for k in ("z_s", "goal", "pointgoal") if k in agent_cfg.inputs})
+        x.update({k: obs[k] for k in ("z_s", "goal", "pointgoal", "z_o") if k in obs})
         for k in ("rgb", "goal_rgb"):
-            if k in agent_cfg.inputs:
+            if k in obs:
                 x[k] = to_float(obs[k])
-        if "rgb" in agent_cfg.inputs and augment is not None and aug_key is not None:
+        if "rgb" in x and augment is not None and aug_key is not None:
             x["rgb"] = augment_lib.augment(jax.random.wrap_key_data(aug_key), x["rgb"], augment.jitter, augment.pad)
         return x
 
@@ -103,8 +106,10 @@ def make_policy(agent_cfg: networks.NetworkConfig, clip_fn: Callable | None = No
         agent_params, frozen = params
         stored = prepare(frozen, obs, carry)
         x = inputs(jax.tree.map(lambda a: a[None], stored), None if aug_key is None else aug_key[None])
-        core, logits, value = agent.apply(agent_params, x, carry.core)
+        (core, logits, value), sown = agent.apply(agent_params, x, carry.core, mutable=["intermediates"])
         logits, value = logits[0], value[0]
+        if store_z_o:
+            stored = dict({k: v for k, v in stored.items() if k != "rgb"}, z_o=sown["intermediates"]["z_o"][0])
         action = categorical.mode(logits) if deterministic else categorical.sample(key, logits)
         extras = {"obs": stored, "logits": logits, "value": value,
                   "log_prob": categorical.log_prob(categorical.log_probs(logits), action)}

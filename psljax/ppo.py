@@ -255,9 +255,10 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
                          f"does not divide ppo.num_envs = {n}")
     acfg = networks.agent_config(config.agent)
     aug = config.augment
-    policy = policy_lib.make_policy(acfg, clip_fn, augment=aug if aug.enabled else None)
-    agent = policy.agent
     encoder_frozen = bool(config.encoder_frozen)
+    # A frozen encoder runs once per frame, in the rollout: the update reads its stored output.
+    policy = policy_lib.make_policy(acfg, clip_fn, augment=aug if aug.enabled else None, store_z_o=encoder_frozen)
+    agent = policy.agent
     tx = make_optimizer(p, encoder_frozen)
     steps_per_update = n * p.rollout_len
     num_updates = max(1, int(config.total_steps) // steps_per_update)

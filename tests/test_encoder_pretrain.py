@@ -132,6 +132,30 @@ def test_a_frozen_encoder_keeps_its_pretrained_weights(pretrained_file, tmp_path
     assert moved and all(moved)
 
 
+def test_a_frozen_encoder_runs_once_per_frame(tmp_path):
+    """With encoder_frozen the rollout stores the encoder's output z_o in place of the frame, and
+    the PPO loss on it equals the loss that runs the encoder again on the stored frames."""
+    config = get_config()
+    ex = experiment.build(config, cache_dir=str(tmp_path))
+    frozen = experiment.frozen_params(ex, config)
+    trainers = {}
+    for flag in (False, True):
+        config.encoder_frozen = flag
+        trainers[flag] = ppo.make_train(config, ex.env, ex.clip_fn)
+    runner = trainers[False].init(jax.random.key(0), frozen)
+    params, key = runner.learner.params, jax.random.key(1)
+    out = {flag: jax.jit(t.collect)(params, frozen, runner.actors, key) for flag, t in trainers.items()}
+    (_, stored, adv, target, _), (_, frames, adv_f, target_f, _) = out[True], out[False]
+    assert "rgb" not in stored.obs and "rgb" in frames.obs
+    assert stored.obs["z_o"].shape == frames.action.shape + (config.agent.embed_dim,)
+    np.testing.assert_array_equal(stored.action, frames.action)
+    np.testing.assert_allclose(adv, adv_f, rtol=1e-5, atol=1e-6)
+    carry0 = runner.actors.carry.core
+    loss = {flag: jax.jit(trainers[flag].loss)(params, carry0, traj, adv_f, target_f)[0]
+            for flag, traj in ((True, stored), (False, frames))}
+    np.testing.assert_allclose(float(loss[True]), float(loss[False]), rtol=1e-5)
+
+
 def test_freezing_needs_an_observation_encoder():
     config = get_config()
     config.encoder_frozen, config.agent.kind = True, "semantic_only"

@@ -148,10 +148,29 @@ def test_siamese_fusion_encodes_the_goal_image_with_the_same_encoder(kind):
     assert not np.allclose(moved, base, atol=1e-6)
 
 
+@pytest.mark.parametrize("kind", networks.OBSERVATION_ENCODER_KINDS)
+def test_a_stored_encoder_output_stands_in_for_the_frame(kind):
+    """The encoder's output z_o, sown from one call and given back in place of rgb (what a frozen
+    encoder's rollout stores), gives the same logits and values without the frame."""
+    cfg = networks.NetworkConfig(kind=kind, core="gru", **SMALL)
+    agent = networks.NavAgent(cfg)
+    obs = make_obs(cfg, jax.random.key(6))
+    params = networks.init_params(agent, jax.random.key(0), obs, agent.initial_carry(B))
+    (_, logits, value), sown = agent.apply(params, obs, agent.initial_carry(B), mutable=["intermediates"])
+    z_o = sown["intermediates"]["z_o"][0].reshape(T, B, -1)
+    chex.assert_shape(z_o, (T, B, cfg.embed_dim))
+    stored = dict({k: v for k, v in obs.items() if k != "rgb"}, z_o=z_o)
+    _, logits_z, value_z = agent.apply(params, stored, agent.initial_carry(B))
+    np.testing.assert_allclose(logits_z, logits, atol=1e-6)
+    np.testing.assert_allclose(value_z, value, atol=1e-6)
+    moved = agent.apply(params, dict(stored, z_o=z_o + 1.0), agent.initial_carry(B))[1]
+    assert not np.allclose(moved, logits, atol=1e-6)  # the agent reads the stored z_o
+
+
 @pytest.mark.parametrize("pointgoal", networks.POINTGOALS)
 def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
     """'oracle': the policy moves with obs['pointgoal']; 'aux': it does not, and a linear head on
-    the core output sows its prediction (T, B, 3); 'none' reads nothing and sows nothing."""
+    the core output sows its prediction (T, B, 3); 'none' reads nothing and sows no prediction."""
     cfg = networks.NetworkConfig(kind="psl", core="gru", pointgoal=pointgoal, **SMALL)
     assert ("pointgoal" in cfg.inputs) == (pointgoal != "none")
     agent = networks.NavAgent(cfg)
@@ -170,7 +189,7 @@ def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
             h = agent.apply(params, jax.tree.map(lambda a: a[t:t + 1], obs), h)[0]
             np.testing.assert_allclose(pred[t], h[-1] @ head["kernel"] + head["bias"], atol=1e-5)
     else:
-        assert "intermediates" not in sown or not sown["intermediates"]
+        assert "pointgoal" not in sown["intermediates"]
     with pytest.raises(ValueError, match="agent.pointgoal"):
         networks.NetworkConfig(pointgoal="gps")
 

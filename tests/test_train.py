@@ -234,3 +234,17 @@ def test_store_prebuild_cli_builds_what_training_reuses(tmp_path, capsys):
     config.env.num_goals = 4
     ex = experiment.build(config, str(tmp_path))
     assert os.stat(path).st_mtime_ns == stamp and ex.store.embeddings.shape == (1, 4, 4, 32)
+
+
+def test_training_benchmark_writes_its_figures(tmp_path, cache_dir):
+    """`python -m psljax.bench_train` on the tiny recipe runs to the end and writes its JSON: the
+    GPU sweep reads that file, so a crash after the timing loses the figures."""
+    from psljax import bench_train
+    out = tmp_path / "train.json"
+    printed = bench_train.main(["--config=configs/tiny.py", "--repeats", "1", "--cache-dir", cache_dir,
+                                "--json", str(out), "--config.ppo.updates_per_chunk=1"])
+    written = json.loads(out.read_text())
+    assert written == printed and written["name"] == "tiny" and written["num_envs"] == 8
+    parts = [written[k] for k in ("env_step_s", "clip_s", "agent_forward_s", "ppo_epochs_s")]
+    assert min(parts) >= 0 and written["clip_s"] > 0 and written["train_frames_per_s"] > 0
+    assert sum(parts) <= 1.5 * written["update_s"] + 1e-3
