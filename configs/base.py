@@ -72,6 +72,7 @@ def base_config() -> ConfigDict:
         lr=2.25e-4, adam_eps=1e-5, weight_decay=1e-6, max_grad_norm=0.2,
         normalize_advantages=False,
         aux_coef=1.0,                      # weight of the pointgoal loss (agent.pointgoal = 'aux')
+        bc_coef=0.0,                       # weight of the teacher-action loss (departure; ppo.expert_loss)
         truncation="terminal",             # time limit: terminal (habitat-baselines) | bootstrap from V(s_t)
         updates_per_chunk=10,              # updates per compiled chunk (one host round trip)
     ))

@@ -41,12 +41,15 @@ Observations: `rgb` (H, W, 3) uint8 (4x less rollout memory than float32; the re
 floats rounded), `depth` (H, W, 1) float32 metres (z-depth, `max_depth` where nothing is hit),
 `goal` (D,) float32 goal-view embedding, `pointgoal` (3,) float32, the goal point in the
 agent's frame (`pointgoal`; privileged: a diagnostic oracle may read it, an auxiliary loss may
-predict it), and with `goal_rgb=True` also `goal_rgb` (H, W, 3) uint8, the goal view rendered at
+predict it), with `expert_action=True` also `expert_action` () int32, a teacher's action
+greedy on the geodesic field (`NavEnv._expert_action`; privileged too: only a training loss may
+read it), and with `goal_rgb=True` also `goal_rgb` (H, W, 3) uint8, the goal view rendered at
 HFOV 90 (ZSON's goal camera; a second render every step) or, from a dataset, its stored goal image.
 """
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 import brax.envs.base
@@ -340,7 +343,8 @@ class NavEnv(brax.envs.base.Env):
 
     houses: `Houses` for S houses; source: where episodes come from, `ImageNavSampler` (training)
     or `DatasetEpisodes` (evaluation); reward_type: 'zson' (full camera rotation) or 'psl' (yaw
-    only, paper Eq. 2); goal_rgb: also give the goal image as `obs["goal_rgb"]` (the source's
+    only, paper Eq. 2); expert_action: also give `obs["expert_action"]` (12 more collision
+    queries a step); goal_rgb: also give the goal image as `obs["goal_rgb"]` (the source's
     stored image, else the goal view rendered); collision_slots: proxies MJX checks per step
     (physics.make_template); render_options: method / tile / k / chunk for `render.render_batch`
     (its defaults when None); auto_reset: start a new episode when one ends (off under
@@ -349,6 +353,7 @@ class NavEnv(brax.envs.base.Env):
 
     def __init__(self, houses: Houses, source, *, reward_type: str = "psl", task: TaskConfig = TaskConfig(),
                  agent: AgentConfig = AgentConfig(), camera: CameraConfig = CameraConfig(), goal_rgb: bool = False,
+                 expert_action: bool = False,
                  collision_slots: int = physics.DEFAULT_SLOTS, render_options: dict | None = None,
                  auto_reset: bool = True):
         self.reward_type = rewards.check_reward_type(reward_type)
@@ -356,12 +361,13 @@ class NavEnv(brax.envs.base.Env):
         self.houses = jax.tree.map(jnp.asarray, houses)
         self.source = jax.tree.map(jnp.asarray, source)
         self.task, self.agent, self.camera, self.goal_rgb = task, agent, camera, goal_rgb
+        self.expert_action = expert_action
         _, self.mjx_model = physics.make_template(collision_slots, agent)
         self.render_options = dict(render_options or {})
         self.auto_reset = auto_reset
 
     def tree_flatten(self):
-        static = (self.reward_type, self.task, self.agent, self.camera, self.goal_rgb,
+        static = (self.reward_type, self.task, self.agent, self.camera, self.goal_rgb, self.expert_action,
                   tuple(sorted(self.render_options.items())), self.auto_reset)
         return (self.houses, self.source, self.mjx_model), static
 
@@ -369,7 +375,7 @@ class NavEnv(brax.envs.base.Env):
     def tree_unflatten(cls, static, leaves):
         env = object.__new__(cls)
         env.houses, env.source, env.mjx_model = leaves
-        env.reward_type, env.task, env.agent, env.camera, env.goal_rgb, options, env.auto_reset = static
+        env.reward_type, env.task, env.agent, env.camera, env.goal_rgb, env.expert_action, options, env.auto_reset = static
         env.render_options = dict(options)
         return env
 
@@ -384,6 +390,8 @@ class NavEnv(brax.envs.base.Env):
     def observation_size(self) -> dict:
         h, w = self.camera.height, self.camera.width
         size = {"rgb": (h, w, 3), "depth": (h, w, 1), "goal": (self.source.goal_dim,), "pointgoal": (3,)}
+        if self.expert_action:
+            size["expert_action"] = ()
         if self.goal_rgb:
             size["goal_rgb"] = (h, w, 3)
         return size
@@ -417,6 +425,26 @@ class NavEnv(brax.envs.base.Env):
                                    width=self.camera.width, hfov_deg=hfov_deg, max_depth=self.camera.max_depth,
                                    **self.render_options)
 
+    def _expert_action(self, ep: Episode, xy, yaw):
+        """One env's privileged teacher action () int32, greedy on the geodesic field d: STOP
+        within the success distance. Else, of the headings yaw + k * turn_deg, the one whose
+        points one and two forward steps ahead have the lowest max d among those where a forward
+        step does not collide (`physics.move_agent`, as `_advance` moves); MOVE_FORWARD when that
+        is the current heading, else the shorter turn towards it. It never looks up or down."""
+        step, turn = self.agent.forward_step, math.radians(self.agent.turn_deg)
+        offsets = turn * jnp.arange(round(360.0 / self.agent.turn_deg))          # (K,) rad, 0 first
+        heading = jnp.stack([jnp.cos(yaw + offsets), jnp.sin(yaw + offsets)], -1)  # (K, 2)
+        d = lambda r: self.source.distance(ep.house, ep.goal, xy + r * heading)  # noqa: E731
+        score = jnp.maximum(d(step), d(2 * step))
+        geoms = jax.tree.map(lambda a: a[ep.house], self.houses.geoms)
+        blocked = jax.vmap(lambda o: physics.move_agent(  # (K,): a forward step at that heading collides
+            self.mjx_model, geoms, physics.AgentPose(xy=xy, yaw=yaw + o, pitch=jnp.zeros_like(yaw)),
+            jnp.int32(MOVE_FORWARD), self.agent)[1])(offsets)
+        best = jnp.argmin(jnp.where(blocked, jnp.inf, score))
+        k = offsets.shape[0]
+        move = jnp.where(best == 0, MOVE_FORWARD, jnp.where(best <= k // 2, TURN_LEFT, TURN_RIGHT))
+        return jnp.where(ep.distance <= self.source.success_distance(ep.goal, self.task), STOP, move).astype(jnp.int32)
+
     def _observe_batch(self, state: State) -> State:
         """Fill `obs` of a batch of states (leading axis B) with one batched render."""
         ep = state.episode
@@ -425,6 +453,8 @@ class NavEnv(brax.envs.base.Env):
         obs = {"rgb": render.to_uint8(rgb), "depth": depth[..., None],
                "goal": self.source.goal_embedding(ep.house, ep.goal, ep.view),
                "pointgoal": pointgoal(state.agent_xy, state.agent_yaw, ep.goal_xy)}
+        if self.expert_action:
+            obs["expert_action"] = jax.vmap(self._expert_action)(ep, state.agent_xy, state.agent_yaw)
         if self.goal_rgb:
             goal_rgb = self.source.goal_image(ep.goal)
             if goal_rgb is None:

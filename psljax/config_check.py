@@ -94,6 +94,7 @@ SCHEMA: dict[str, Rule] = {
     "ppo.clip_value_loss": BOOL, "ppo.entropy_coef": number(0), "ppo.value_coef": number(0),
     "ppo.lr": number(0, lo_open=True), "ppo.adam_eps": number(0, lo_open=True), "ppo.weight_decay": number(0),
     "ppo.max_grad_norm": number(0, lo_open=True), "ppo.normalize_advantages": BOOL, "ppo.aux_coef": number(0),
+    "ppo.bc_coef": number(0),
     "ppo.truncation": one_of(*TRUNCATIONS),
     "augment.enabled": BOOL, "augment.jitter": number(0, 1), "augment.pad": integer(0),
     "support_bank.enabled": BOOL, "support_bank.threshold": number(-1, 1), "support_bank.capacity": POSITIVE,
@@ -159,7 +160,7 @@ def validate(config, *, resumed: bool = False) -> None:
 
 # Keys added to the recipes after runs were made, each with the value that reproduces what runs
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
-ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False}
+ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "ppo.bc_coef": 0.0}
 
 
 def with_added_keys(data: dict) -> tuple[dict, list[str]]:

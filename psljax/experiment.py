@@ -115,7 +115,8 @@ def build(config, cache_dir: str = ".cache") -> Experiment:
     task = task_config(config)
     env = nav_env.NavEnv(nav_env.build_houses(scenes), nav_env.ImageNavSampler(space, store.goal_views(space)),
                          reward_type=config.env.reward_type, task=task, agent=AgentConfig(),
-                         camera=camera_config(config), goal_rgb=bool(config.env.goal_rgb))
+                         camera=camera_config(config), goal_rgb=bool(config.env.goal_rgb),
+                         expert_action=float(config.ppo.bc_coef) > 0)
     clip_fn = lambda params, rgb: encode_image(clip, params, rgb)  # noqa: E731
     return Experiment(env, clip, clip_fn, store, seeds)
 

@@ -21,7 +21,7 @@ state at each sequence start taken from the rollout, re-run with the episode-sta
   B_t = V(s_t): NavEnv keeps no terminal observation, so a truncated step's own value stands in
   A_t = delta_t + gamma * lambda * (1 - done_t) * A_{t+1},   R_t = A_t + V(s_t)
   L = -E[min(rho A, clip(rho, 1 +- eps) A)] + c_v * 0.5 E[max((V - R)^2, (V_clip - R)^2)] - c_e H
-    (+ c_aux * `pointgoal_loss` with agent.pointgoal = 'aux')
+    (+ c_aux * `pointgoal_loss` with agent.pointgoal = 'aux', + c_bc * `expert_loss` with ppo.bc_coef > 0)
 with rho = pi/pi_old and V_clip = V_old + clip(V - V_old, +-eps). Advantages are not normalised
 (ZSON). Adam(lr, eps) with L2 weight decay added to the clipped gradient (torch Adam semantics).
 
@@ -100,6 +100,12 @@ def pointgoal_loss(predicted, pointgoal):
     return jnp.mean(jnp.sum((predicted - pointgoal) ** 2, axis=-1))
 
 
+def expert_loss(logits, expert):
+    """Cross-entropy of the policy (T, B, A) against the teacher's actions (T, B):
+    -mean_t,b log pi(a*_t,b | s_t,b) (a departure: PPO plus a DAgger-style term on the learner's own states)."""
+    return -jnp.mean(categorical.log_prob(categorical.log_probs(logits), expert))
+
+
 def minibatch_indices(key, num_envs: int, num_minibatches: int, num_shards: int):
     """Env indices of each minibatch, (M, N / M): envs split into `num_shards` contiguous blocks,
     each block shuffled with its own key, minibatch m taking the m-th slice of every block."""
@@ -172,6 +178,7 @@ class Transition(NamedTuple):
     reward: jax.Array
     done: jax.Array
     truncation: jax.Array
+    expert: jax.Array        # (N,) int32 the env's teacher action for obs (`NavEnv._expert_action`)
 
 
 class Trainer(NamedTuple):
@@ -270,6 +277,8 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     if missing:
         raise ValueError(f"agent.kind = {acfg.kind!r} needs observation keys {missing}; the env "
                          f"provides {sorted(state_shape.obs)}")
+    if p.bc_coef > 0 and "expert_action" not in state_shape.obs:
+        raise ValueError(f"ppo.bc_coef = {p.bc_coef}: the env gives no obs['expert_action'] to imitate")
     if "truncation" not in state_shape.info:
         raise ValueError(f"env info must hold 'truncation' (time-limit flag); it has {sorted(state_shape.info)}")
     metric_names = tuple(sorted(state_shape.metrics))
@@ -317,7 +326,8 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
             stats.update({f"episode/{m}": jnp.where(done, s.metrics[m], 0.0) for m in final_metrics})
             stats.update({f"step/{m}": s.metrics[m] / steps_per_update for m in step_metrics})
             tr = Transition(extras["obs"], aug_key, action, extras["log_prob"], extras["value"],
-                            s.reward.astype(jnp.float32), done, trunc)
+                            s.reward.astype(jnp.float32), done, trunc,
+                            a.env_state.obs.get("expert_action", jnp.zeros((n,), jnp.int32)))
             nxt = Actors(s, carry.replace(first=done), jnp.where(done, 0.0, ep_return))
             return nxt, (tr, jax.tree.map(jnp.sum, stats))
 
@@ -332,6 +342,9 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         if acfg.pointgoal == "aux":
             aux["pointgoal_loss"] = pointgoal_loss(sown["intermediates"]["pointgoal"][0], x["pointgoal"])
             loss = loss + p.aux_coef * aux["pointgoal_loss"]
+        if p.bc_coef > 0:
+            aux["expert_loss"] = expert_loss(logits, mb.expert)
+            loss = loss + p.bc_coef * aux["expert_loss"]
         return loss, aux
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)

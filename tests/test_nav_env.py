@@ -14,7 +14,7 @@ import pytest
 
 from envs import episodes, geodesic, goal_pools
 from envs.config import CameraConfig, TaskConfig
-from envs.nav_env import (LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, DatasetEpisodes, FreezeDone, GoalViews,
+from envs.nav_env import (LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, DatasetEpisodes, FreezeDone, GoalViews,
                           ImageNavSampler, NavEnv, build_houses, random_goal_views)
 from envs.scene import generate_house, house_seeds
 
@@ -218,6 +218,30 @@ def test_stop_terminates_and_scores_success(world, start):
     d0 = np.asarray(start.metrics["distance_to_goal"])
     np.testing.assert_allclose(out.metrics["soft_spl"], np.maximum(0, 1 - d / d0), atol=0.01)
     np.testing.assert_array_equal(out.info["steps"], 0)
+
+
+def test_the_expert_action_walks_to_the_goal(world):
+    """Following obs['expert_action'] for 120 steps (time limit 200) finishes episodes by STOP and
+    succeeds in nearly all of them; its forward steps never collide, and it never tilts."""
+    env = world["env"]
+    env = NavEnv(env.houses, env.source, reward_type="psl", task=TaskConfig(max_steps=200), camera=env.camera,
+                 render_options=env.render_options, expert_action=True)
+    assert "expert_action" not in world["env"].observation_size and env.observation_size["expert_action"] == ()
+
+    @jax.jit
+    def follow(key):
+        def step(s, _):
+            a = s.obs["expert_action"]
+            nxt = env.step_batch(s, a)
+            return nxt, (a, nxt.done, nxt.metrics["success"], nxt.info["collided"], nxt.info["truncation"])
+        return jax.lax.scan(step, env.reset_batch(jax.random.split(key, N)), None, length=120)[1]
+
+    action, done, success, collided, truncated = (np.asarray(x) for x in follow(jax.random.key(3)))
+    done = done > 0
+    assert done.sum() >= 2 * N and not truncated.any()
+    assert success[done].mean() >= 0.95
+    assert not collided[action == MOVE_FORWARD].any()
+    assert set(np.unique(action)) <= {STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT}
 
 
 def test_reward_type_reaches_the_angle(world, start):

@@ -169,9 +169,10 @@ def test_two_devices_give_the_single_device_update(tmp_path):
     assert "moved" in res.stdout
 
 
-def test_pointgoal_aux_loss_adds_to_the_ppo_loss():
+def test_aux_and_expert_losses_add_to_the_ppo_loss():
     """agent.pointgoal = 'aux': the loss is PPO's plus ppo.aux_coef * mean_t,b sum_k (pred - pointgoal)^2
-    (a NumPy reference from the sown prediction), and that term trains the head. A ZSON agent
+    (a NumPy reference from the sown prediction), and that term trains the head; ppo.bc_coef adds
+    bc_coef * mean_t,b -log softmax(logits)[expert action] (a NumPy log-sum-exp). A ZSON agent
     on one real house with random goal embeddings (no CLIP, no goal-view store to build)."""
     from configs.tiny import get_config
     from envs import goal_pools
@@ -194,9 +195,10 @@ def test_pointgoal_aux_loss_adds_to_the_ppo_loss():
            "prev_action": jnp.asarray(rng.integers(0, 6, (t, n)), jnp.int32), "first": jnp.zeros((t, n), bool)}
     f = lambda *shape: jnp.asarray(rng.standard_normal(shape), jnp.float32)  # noqa: E731
     mb = ppo.Transition(obs, None, jnp.asarray(rng.integers(0, 6, (t, n)), jnp.int32), f(t, n) - 2.0, f(t, n),
-                        f(t, n), jnp.zeros((t, n), bool), jnp.zeros((t, n), bool))
+                        f(t, n), jnp.zeros((t, n), bool), jnp.zeros((t, n), bool),
+                        jnp.asarray(rng.integers(0, 6, (t, n)), jnp.int32))
     adv, target = f(t, n), f(t, n)
-    config.ppo.aux_coef = 2.0
+    config.ppo.aux_coef, config.ppo.bc_coef = 2.0, 0.5
     tr = ppo.make_train(config, env)
     carry0 = tr.policy.init_carry(n).core
     x = tr.policy.inputs(obs)
@@ -206,6 +208,10 @@ def test_pointgoal_aux_loss_adds_to_the_ppo_loss():
     want = np.mean(np.sum((np.asarray(sown["intermediates"]["pointgoal"][0]) - np.asarray(obs["pointgoal"])) ** 2, -1))
     ppo_only, _ = ppo.ppo_loss(logits, value, mb.action, mb.logp, mb.value, adv, target, config.ppo.clip_eps,
                                config.ppo.value_coef, config.ppo.entropy_coef)
+    z = np.asarray(logits, np.float64)
+    log_softmax = z - (z.max(-1, keepdims=True) + np.log(np.exp(z - z.max(-1, keepdims=True)).sum(-1, keepdims=True)))
+    bc = -np.mean(np.take_along_axis(log_softmax, np.asarray(mb.expert)[..., None], -1))
     np.testing.assert_allclose(float(aux["pointgoal_loss"]), want, rtol=1e-5)
-    np.testing.assert_allclose(float(loss), float(ppo_only) + 2.0 * want, rtol=1e-4)
+    np.testing.assert_allclose(float(aux["expert_loss"]), bc, rtol=1e-5)
+    np.testing.assert_allclose(float(loss), float(ppo_only) + 2.0 * want + 0.5 * bc, rtol=1e-4)
     assert np.abs(np.asarray(grads["params"]["pointgoal_head"]["kernel"])).max() > 0
