@@ -185,7 +185,7 @@ def test_aux_and_expert_losses_add_to_the_ppo_loss():
     space = goal_pools.build_episode_space(scenes, 4)
     t, n, d, size = 3, 8, 16, 16
     env = NavEnv(build_houses(scenes), ImageNavSampler(space, random_goal_views(space, 2, d)),
-                 camera=CameraConfig(height=size, width=size))
+                 camera=CameraConfig(height=size, width=size), expert_action=True)
     config = get_config()
     config.agent.update(kind="zson", pointgoal="aux")
     rng = np.random.default_rng(0)
@@ -199,6 +199,8 @@ def test_aux_and_expert_losses_add_to_the_ppo_loss():
                         jnp.asarray(rng.integers(0, 6, (t, n)), jnp.int32))
     adv, target = f(t, n), f(t, n)
     config.ppo.aux_coef, config.ppo.bc_coef = 2.0, 0.5
+    with pytest.raises(ValueError, match=r"ppo.bc_coef = 0.5: the env gives no obs\['expert_action'\]"):
+        ppo.make_train(config, env.replace(expert_action=False))
     tr = ppo.make_train(config, env)
     carry0 = tr.policy.init_carry(n).core
     x = tr.policy.inputs(obs)
