@@ -6,6 +6,10 @@ Train it in chained runs of under 9 minutes, each resuming the last one's lean c
 (`scripts/gpu_train.sh`). Build its goal-view store on a CPU first (`python -m psljax.experiment
 --config=configs/navigator.py`, about 10 minutes on 2 cores) and carry it along with the slim
 wheels (`scripts/slim_wheels.sh`). docs/NAVIGATOR_MODEL_CARD.md has the measured results.
+
+Measured (2026-12-21, one H100, seed 0): 52.4 M steps in three chained calls (882 s of training at
+60.6k env-steps/s) give 35.1 % val ImageNav and 32.1 % zero-shot ObjectNav (pretrained/navigator).
+That budget misses the 60 % ImageNav target; training success was still rising (47.5 %).
 """
 from configs.default import get_config as default_config
 
