@@ -10,9 +10,9 @@ wheels (`scripts/slim_wheels.sh`). docs/NAVIGATOR_MODEL_CARD.md has the measured
 Measured (2026-12-21, one H100, seed 0): 52.4 M steps in three chained calls (882 s of training at
 60.6k env-steps/s) give 35.1 % val ImageNav and 32.1 % zero-shot ObjectNav (pretrained/navigator).
 That budget misses the 60 % ImageNav target; training success was still rising (47.5 %). Trained on
-to 123 M steps (3,760 updates, 1,935 s; fifteenth session, then on an H200): ImageNav 42.7 %, but
-ObjectNav 24.9 %, as the agent learns to stop short of objects (docs/LEARNING.md). The shipped folder
-keeps update 1600.
+on an H200 to 123 M steps (3,760 updates, 1,935 s of training in all), the run gives 42.7 % ImageNav
+but 24.9 % ObjectNav: the agent learns to stop short of objects (docs/LEARNING.md). The shipped
+folder keeps update 1600.
 """
 from configs.default import get_config as default_config
 

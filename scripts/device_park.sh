@@ -2,7 +2,7 @@
 # The device tool copies the whole working tree plus the carried paths, 64 MiB in all. With the
 # navigator's goal-view store (17 MB), the slim wheels (17 MB) and a chained run folder (19 MB)
 # that leaves too little room for the committed evidence (docs/learning/runs) and the shipped
-# navigators (pretrained/<name>/ with checkpoints/, their eval reports included: about 33 MB),
+# navigators (pretrained/<name>/ with checkpoints/, their eval reports included): 78 MB together,
 # which no training command reads (pretrained/encoder-default, which configs/default.py reads,
 # stays). `park` moves those folders to .parked/ (ignored) before a run call; `unpark` puts them
 # back after it. git status shows them deleted while parked: never commit then. A local eval.py of
