@@ -126,8 +126,14 @@ def read_meta(run_dir: str, step: int | None = None) -> tuple[int, dict]:
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{run_dir}: no checkpoint under {os.path.join(run_dir, 'checkpoints')}")
+    return step, read_step_meta(mngr, step)["config"]
+
+
+def read_step_meta(mngr: ocp.CheckpointManager, step: int) -> dict:
+    """The meta saved with checkpoint `step`: {"config": dict (keys added since filled in, as in
+    config_check.with_added_keys), "shapes": {leaf path: shape}}."""
     meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-    return step, config_check.with_added_keys(meta["config"])[0]
+    return dict(meta, config=config_check.with_added_keys(meta["config"])[0])
 
 
 def check_compatible(run_dir: str, wanted_config: dict, step: int | None = None) -> int:
@@ -143,7 +149,7 @@ def restore(mngr: ocp.CheckpointManager, step: int, abstract_state: Any):
     """The state of checkpoint `step` shaped (and sharded) like `abstract_state` (jax.eval_shape
     of the trainer's init, with shardings); ValueError naming the first leaf whose shape differs."""
     target = _abstract_data(abstract_state)
-    saved = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]["shapes"]
+    saved = read_step_meta(mngr, step)["shapes"]
     wanted = _shapes(target)
     for path in sorted(set(saved) | set(wanted)):
         if saved.get(path) != wanted.get(path):

@@ -7,6 +7,7 @@ missing keys are errors too, so a misspelt recipe field is not silently ignored.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -196,6 +197,12 @@ def load_run_config(run_dir: str) -> ConfigDict:
         raise ValueError(f"{path}: expected a JSON object of config sections, got a {type(data).__name__}")
     data, added = with_added_keys(data)
     if added:
-        print(f"{path} predates the config keys {', '.join(added)}: read as "
-              + ", ".join(f"{k} = {ADDED_KEYS[k]!r}" for k in added), file=sys.stderr)
+        _note_added_keys(path, tuple(added))
     return ConfigDict(data)
+
+
+@functools.lru_cache(maxsize=None)
+def _note_added_keys(path: str, added: tuple[str, ...]) -> None:
+    """The note on a run's older config, printed once a process per file (eval.py reads it often)."""
+    print(f"{path} predates the config keys {', '.join(added)}: read as "
+          + ", ".join(f"{k} = {ADDED_KEYS[k]!r}" for k in added), file=sys.stderr)

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from psljax import augment as augment_lib
-from psljax import categorical, config_check, networks
+from psljax import categorical, networks
 from psljax.config_check import load_run_config
 
 
@@ -192,8 +192,8 @@ def load_policy(run_dir: str, step="latest", clip=None) -> RunPolicy:
     step = steps[-1] if step in (None, "latest") else int(step)
     config = run_config(run_dir)
     mngr = checkpoint.manager(run_dir, keep=1_000_000)
-    meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-    saved = config_check.with_added_keys(meta["config"])[0]
+    meta = checkpoint.read_step_meta(mngr, step)
+    saved = meta["config"]
     diffs = checkpoint.config_mismatch(saved, config.to_dict())
     if diffs:
         raise ValueError(f"{run_dir} checkpoint {step} was written by another architecture than config.json: "

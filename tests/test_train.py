@@ -17,7 +17,7 @@ import pytest
 import train
 from configs.tiny import get_config
 from conftest import damage_checkpoint
-from psljax import checkpoint, experiment, training
+from psljax import checkpoint, config_check, experiment, training
 
 
 @pytest.fixture(scope="module")
@@ -48,6 +48,8 @@ def test_resume_continues_exactly(tmp_path, cache_dir, capsys):
                                                            f"--config.total_steps={4 * per_update}",
                                                            "--no-progress", f"--cache-dir={cache_dir}"]))
     assert "predates the config keys agent.goal_fusion, encoder_init" in capsys.readouterr().err
+    config_check.load_run_config(run_dir)            # a second read of the same file: no second note
+    assert "predates" not in capsys.readouterr().err
     assert (cfg.agent.goal_fusion, cfg.encoder_init) == ("late", "")
     resumed, last = training.train(cfg, run_dir, resume=True, cache_dir=cache_dir, progress=False)
 
