@@ -10,14 +10,17 @@ wheels (`scripts/slim_wheels.sh`). docs/NAVIGATOR_MODEL_CARD.md has the measured
 Measured (2026-12-21, one H100, seed 0): 52.4 M steps in three chained calls (882 s of training at
 60.6k env-steps/s) give 35.1 % val ImageNav and 32.1 % zero-shot ObjectNav (pretrained/navigator).
 That budget misses the 60 % ImageNav target; training success was still rising (47.5 %). Trained on
-on an H200 to 123 M steps (3,760 updates, 1,935 s of training in all), the run gives 42.7 % ImageNav
+an H200 to 123 M steps (3,760 updates, 1,935 s of training in all), the run gives 42.7 % ImageNav
 but 24.9 % ObjectNav: the agent learns to stop short of objects (docs/LEARNING.md). The shipped
 folder keeps update 1600.
+
+Table 4's rows at this scale: `--config=configs/navigator.py:<row>` (`configs/ablations.py`).
 """
+from configs.ablations import apply_ablation
 from configs.default import get_config as default_config
 
 
-def get_config():
+def get_config(row: str = ""):
     c = default_config()
     c.encoder_init, c.encoder_frozen = "", False   # the default's pretrained encoder fits its architecture only
     c.name = "navigator"
@@ -28,4 +31,4 @@ def get_config():
     c.ppo.update(num_envs=1024, rollout_len=32, epochs=2, num_minibatches=4, lr=5e-4, updates_per_chunk=10)
     c.support_bank.capacity = 20_000       # <= 10 MB, so the shipped folder stays under 20 MB
     c.log.update(checkpoint_every=4_000_000, keep_checkpoints=1)
-    return c
+    return apply_ablation(c, row)

@@ -1,8 +1,9 @@
 """docs/RESULTS.md regenerated from runs and stores: the paper's experiments in our world (issue 12).
 
 Runs are folders `<runs>/<row>-s<seed>` (row: a Table 4 row of `configs/ablations.py`, 'psl' for
-the full method; seed: the training seed), each evaluated with eval.py on the same episodes, so
-that `psljax.results` can stack its seeds. A row without runs is printed as "not run", never
+the full method; seed: the training seed), or run folders named with `--row <row>=<run>` (a shipped
+run such as pretrained/navigator), each evaluated with eval.py on the same episodes, so that
+`psljax.results` can stack its seeds. A row without runs is printed as "not run", never
 dropped. Fig. II comes from two goal-view stores of the same houses and goals, one built with GVS
 and one without (`python -m psljax.goal_store build ... [--no-gvs]`).
 
@@ -44,6 +45,19 @@ def row_runs(root: str, row: str) -> list[str]:
     return sorted(p for p in glob.glob(os.path.join(root, f"{row}-s*")) if os.path.isdir(p))
 
 
+def table4_runs(root: str, named: list[str] = ()) -> dict[str, list[str]]:
+    """{Table 4 row: its run folders}: those under `root` and those named as '<row>=<run folder>'."""
+    rows = {row: row_runs(root, row) for row in TABLE4_PAPER}
+    for item in named:
+        row, sep, run = item.partition("=")
+        if not sep or row not in rows:
+            raise ValueError(f"--row {item!r}: give <row>=<run folder>, row one of {sorted(rows)}")
+        if not os.path.isdir(run):
+            raise FileNotFoundError(f"--row {item!r}: no run folder {run!r}")
+        rows[row] = sorted(set(rows[row]) | {run})
+    return rows
+
+
 def evaluated(runs: list[str], task_mode: str) -> list[str]:
     """The runs that have the eval report <run>/eval/<task_mode>.json."""
     return [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
@@ -69,12 +83,12 @@ def _paper(v) -> str:
     return "-" if v is None else f"{v[0]:.1f} / {v[1]:.1f}"
 
 
-def table4(root: str) -> str:
+def table4(rows: dict[str, list[str]]) -> str:
     head = ("| row | SPM | GVS | PRR | " + " | ".join(f"{lab} SR (ours) | {lab} SPL (ours) | {lab} paper SR / SPL"
                                                      for _, lab in TABLE4_TASKS) + " |")
     lines = [head, "|" + " --- |" * (4 + 3 * len(TABLE4_TASKS))]
     for row, (spm, gvs, prr, *paper) in TABLE4_PAPER.items():
-        runs = row_runs(root, row)
+        runs = rows[row]
         cells = []
         for (task, _), ref in zip(TABLE4_TASKS, paper):
             cells += [cell(runs, task, "success")[0], cell(runs, task, "spl")[0], _paper(ref)]
@@ -188,8 +202,8 @@ def verdict_share(claim: str, p: list[float], totals: list[int]) -> str:
             f"{100 * (d + half):+.1f}).")
 
 
-def claims(root: str, table5_runs: list[str]) -> str:
-    sr = lambda row, task: matrix(row_runs(root, row), task)  # noqa: E731
+def claims(rows: dict[str, list[str]], table5_runs: list[str]) -> str:
+    sr = lambda row, task: matrix(rows[row], task)  # noqa: E731
     image = TABLE4_TASKS[0][0]
     lines = [verdict(f"PSL beats ZSON on {label} (SR)", sr("psl", task), sr("zson", task)) for task, label in TABLE4_TASKS]
     lines += [verdict(f"{name} alone adds to ZSON (ZSIN-image SR)", sr(row, image), sr("zson", image))
@@ -249,9 +263,9 @@ directions of the claims are comparable, not the values.
 """
 
 
-def report(runs: str, table5_runs: list[str], gvs_store: str | None, no_gvs_store: str | None,
+def report(rows: dict[str, list[str]], table5_runs: list[str], gvs_store: str | None, no_gvs_store: str | None,
            clip_name: str, figures: str, notes: str | None, command: str) -> str:
-    parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", table4(runs), "",
+    parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", table4(rows), "",
              f"## Table 5: goal embeddings of text goals ({', '.join(table5_runs) or 'no runs'})",
              table5(table5_runs), "", "## Support banks: Table 5's support sets and Supp. Fig. VI's bank sizes",
              banks(table5_runs), "", "## Unseen categories: Supp. Table IV", unseen(table5_runs), ""]
@@ -264,7 +278,7 @@ def report(runs: str, table5_runs: list[str], gvs_store: str | None, no_gvs_stor
         table, fig_claim = fig2(gvs_store, no_gvs_store, load_clip(clip_name, None), png)
         parts += ["## Fig. II: what the goal views show", table, "",
                   f"![Fig. II]({os.path.relpath(png, os.path.dirname(figures) or '.')})", ""]
-    parts += ["## The claims", claims(runs, table5_runs)]
+    parts += ["## The claims", claims(rows, table5_runs)]
     parts += [fig_claim or "- GVS moves goal views away from 'wall' and 'room': **not run**.", ""]
     if notes:
         with open(notes) as f:
@@ -277,6 +291,8 @@ def report(runs: str, table5_runs: list[str], gvs_store: str | None, no_gvs_stor
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m psljax.paper_report", description=__doc__.split("\n")[0])
     p.add_argument("--runs", default="runs/paper", help="folder of <row>-s<seed> run folders (Table 4)")
+    p.add_argument("--row", action="append", default=[], metavar="ROW=RUN",
+                   help="a run folder of a Table 4 row outside --runs (repeatable), e.g. psl=pretrained/navigator")
     p.add_argument("--table5-runs", nargs="*", default=None,
                    help="run folders of Table 5 and the bank rows (default: Table 4's psl row)")
     p.add_argument("--gvs-store", default=None, help="goal-view store built with GVS (Fig. II)")
@@ -287,8 +303,9 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="Markdown file to write (default: print)")
     argv = sys.argv[1:] if argv is None else argv
     args = p.parse_args(argv)
-    t5 = row_runs(args.runs, "psl") if args.table5_runs is None else args.table5_runs
-    text = report(args.runs, t5, args.gvs_store, args.no_gvs_store, args.clip, args.figures, args.notes,
+    rows = table4_runs(args.runs, args.row)
+    t5 = rows["psl"] if args.table5_runs is None else args.table5_runs
+    text = report(rows, t5, args.gvs_store, args.no_gvs_store, args.clip, args.figures, args.notes,
                   "python -m psljax.paper_report " + " ".join(argv))
     if args.out:
         with open(args.out, "w") as f:

@@ -81,8 +81,18 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     assert paper_report.cell(runs, "objectnav-sei", "success") == ("not run", None)
     t5 = paper_report.table5(runs)
     assert "| SEI (Eq. 3 over the support bank) | 75.0 (" in t5 and "| raw text embedding (no SEI) | not run |" in t5
-    t4 = paper_report.table4(str(tmp_path))
+    t4 = paper_report.table4(paper_report.table4_runs(str(tmp_path)))
     assert t4.count("not run") == 5 * 6 + 4  # five rows with no runs, and psl without its 2 other tasks
+    shipped = tmp_path / "shipped"  # a run folder outside --runs, named for the zson row
+    write_report(shipped, [ep("zson", 0, i, 0.0, "bed") for i in range(4)])
+    rows4 = paper_report.table4_runs(str(tmp_path), [f"zson={shipped}"])
+    assert rows4["zson"] == [str(shipped)] and rows4["psl"] == runs
+    assert "| zson | - | - | - | not run | not run | 12.7 / 6.5 | not run | not run | 10.6 / 6.5 | 0.0 (" in \
+        paper_report.table4(rows4)
+    with pytest.raises(ValueError, match="row one of"):
+        paper_report.table4_runs(str(tmp_path), [f"zsn={shipped}"])
+    with pytest.raises(FileNotFoundError, match="no run folder"):
+        paper_report.table4_runs(str(tmp_path), [f"zson={tmp_path / 'none'}"])
     (tmp_path / "psl-s0" / "eval" / "instancenav_text-sei.json").rename(
         tmp_path / "psl-s0" / "eval" / "objectnav-sei-bank-random1k.json")
     rows = paper_report.banks(runs).splitlines()
