@@ -26,7 +26,7 @@ from psljax import results
 # The paper's figures (SR / SPL, %), HM3D: Table 4 (InstanceNav image, InstanceNav text, ObjectNav)
 # and Table 5 (InstanceNav text goals).
 TABLE4_TASKS = (("instancenav_image-image", "ZSIN-image"), ("instancenav_text-sei", "ZSIN-text"),
-                ("objectnav-sei", "ZSON"))
+                ("objectnav-sei", "ObjectNav"))
 TABLE4_PAPER = {
     "zson": ("-", "-", "-", (12.7, 6.5), (10.6, 6.5), (25.5, 12.6)),
     "spm": ("x", "-", "-", (19.5, 7.9), (13.0, 5.6), (33.7, 15.8)),
