@@ -165,10 +165,14 @@ def unseen(runs: list[str]) -> str:
                 pass
         lines.append(f"| {label} | {cell(runs, task, 'success')[0]} | {cell(runs, task, 'spl')[0]} | {rand} | "
                      f"{_paper(ref)} |")
-    have = evaluated(runs, "objectnav-sei-unseen")
-    if have:
-        lines += ["", "Per category (unseen):", "", results.table(results.read_episodes(have, "objectnav-sei-unseen"))]
-    return "\n".join(lines)
+    return "\n".join(lines + per_category(runs, "objectnav-sei-unseen", "Per category (unseen)"))
+
+
+def per_category(runs: list[str], task_mode: str, title: str) -> list[str]:
+    """Markdown lines: `title`, then the per-category table of `task_mode` over the runs that have it
+    (`psljax.results.table`); none when no run has it."""
+    have = evaluated(runs, task_mode)
+    return ["", f"{title}:", "", results.table(results.read_episodes(have, task_mode))] if have else []
 
 
 def verdict(claim: str, better: np.ndarray | None, worse: np.ndarray | None) -> str:
@@ -265,7 +269,8 @@ directions of the claims are comparable, not the values.
 
 def report(rows: dict[str, list[str]], table5_runs: list[str], gvs_store: str | None, no_gvs_store: str | None,
            clip_name: str, figures: str, notes: str | None, command: str) -> str:
-    parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", table4(rows), "",
+    parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", table4(rows),
+             *per_category(rows["psl"], "objectnav-sei", "Per category, ObjectNav, the psl row"), "",
              f"## Table 5: goal embeddings of text goals ({', '.join(table5_runs) or 'no runs'})",
              table5(table5_runs), "", "## Support banks: Table 5's support sets and Supp. Fig. VI's bank sizes",
              banks(table5_runs), "", "## Unseen categories: Supp. Table IV", unseen(table5_runs), ""]

@@ -79,6 +79,9 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     text, (mean, lo, hi) = paper_report.cell(runs, "instancenav_text-sei", "success")
     assert mean == pytest.approx(75.0) and lo <= mean <= hi and text.endswith("2 training seeds")
     assert paper_report.cell(runs, "objectnav-sei", "success") == ("not run", None)
+    cats = paper_report.per_category(runs, "instancenav_text-sei", "By category")
+    assert cats[1] == "By category:" and "| bed | 4 | 75.0 (" in cats[3]  # both seeds' rows of the 4 episodes
+    assert paper_report.per_category(runs, "objectnav-sei", "By category") == []
     t5 = paper_report.table5(runs)
     assert "| SEI (Eq. 3 over the support bank) | 75.0 (" in t5 and "| raw text embedding (no SEI) | not run |" in t5
     t4 = paper_report.table4(paper_report.table4_runs(str(tmp_path)))
