@@ -206,7 +206,15 @@ def verdict_share(claim: str, p: list[float], totals: list[int]) -> str:
             f"{100 * (d + half):+.1f}).")
 
 
-def claims(rows: dict[str, list[str]], table5_runs: list[str]) -> str:
+TEXT_TASKS = (("instancenav_text", "InstanceNav text"), ("objectnav", "ObjectNav"))
+
+
+def claims(rows: dict[str, list[str]], table5_runs: list[str], size_banks: list[str] = (),
+           instance_bank: str | None = None) -> str:
+    """The verdict lines: Table 4's claims on `rows`, Table 5's on `table5_runs`; with `size_banks`
+    (bank stems from small to large) Supp. Fig. VI's, each bank over the one before it; with
+    `instance_bank` (the stem of the val houses' instance images) Table 5's, that the run's own
+    training bank does at least as well (the paper: 12.4 against 11.1 SR)."""
     sr = lambda row, task: matrix(rows[row], task)  # noqa: E731
     image = TABLE4_TASKS[0][0]
     lines = [verdict(f"PSL beats ZSON on {label} (SR)", sr("psl", task), sr("zson", task)) for task, label in TABLE4_TASKS]
@@ -217,7 +225,16 @@ def claims(rows: dict[str, list[str]], table5_runs: list[str]) -> str:
                          sr("psl", "objectnav-sei-unseen"), sr("zson", "objectnav-text-unseen")))
     lines += [verdict(f"SEI lifts {label} goals over the raw text embedding (SR)",
                       matrix(table5_runs, f"{task}-sei"), matrix(table5_runs, f"{task}-text"))
-              for task, label in (("instancenav_text", "InstanceNav text"), ("objectnav", "ObjectNav"))]
+              for task, label in TEXT_TASKS]
+    for small, large in zip(size_banks, size_banks[1:]):
+        sizes = f"{large} ({_bank_size(table5_runs, large)} members) over {small} ({_bank_size(table5_runs, small)})"
+        lines += [verdict(f"A larger support bank lifts {label} goals: {sizes} (SR)",
+                          matrix(table5_runs, f"{task}-sei-bank-{large}"), matrix(table5_runs, f"{task}-sei-bank-{small}"))
+                  for task, label in TEXT_TASKS]
+    if instance_bank:
+        lines += [verdict(f"The run's own training bank beats the instance images {instance_bank} on {label} goals (SR)",
+                          matrix(table5_runs, f"{task}-sei"), matrix(table5_runs, f"{task}-sei-bank-{instance_bank}"))
+                  for task, label in TEXT_TASKS]
     return "\n".join(lines)
 
 
@@ -268,7 +285,8 @@ directions of the claims are comparable, not the values.
 
 
 def report(rows: dict[str, list[str]], table5_runs: list[str], gvs_store: str | None, no_gvs_store: str | None,
-           clip_name: str, figures: str, notes: str | None, command: str) -> str:
+           clip_name: str, figures: str, notes: str | None, command: str, size_banks: list[str] = (),
+           instance_bank: str | None = None) -> str:
     parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", table4(rows),
              *per_category(rows["psl"], "objectnav-sei", "Per category, ObjectNav, the psl row"), "",
              f"## Table 5: goal embeddings of text goals ({', '.join(table5_runs) or 'no runs'})",
@@ -283,7 +301,7 @@ def report(rows: dict[str, list[str]], table5_runs: list[str], gvs_store: str | 
         table, fig_claim = fig2(gvs_store, no_gvs_store, load_clip(clip_name, None), png)
         parts += ["## Fig. II: what the goal views show", table, "",
                   f"![Fig. II]({os.path.relpath(png, os.path.dirname(figures) or '.')})", ""]
-    parts += ["## The claims", claims(rows, table5_runs)]
+    parts += ["## The claims", claims(rows, table5_runs, size_banks, instance_bank)]
     parts += [fig_claim or "- GVS moves goal views away from 'wall' and 'room': **not run**.", ""]
     if notes:
         with open(notes) as f:
@@ -300,6 +318,10 @@ def main(argv=None):
                    help="a run folder of a Table 4 row outside --runs (repeatable), e.g. psl=pretrained/navigator")
     p.add_argument("--table5-runs", nargs="*", default=None,
                    help="run folders of Table 5 and the bank rows (default: Table 4's psl row)")
+    p.add_argument("--size-banks", nargs="*", default=[], metavar="STEM",
+                   help="support-bank stems from small to large for Supp. Fig. VI's claim, e.g. nav1000 nav10000 nav32k")
+    p.add_argument("--instance-bank", default=None, metavar="STEM",
+                   help="the stem of the val houses' instance-image bank for Table 5's support-set claim")
     p.add_argument("--gvs-store", default=None, help="goal-view store built with GVS (Fig. II)")
     p.add_argument("--no-gvs-store", default=None, help="the same houses' store built with --no-gvs (Fig. II)")
     p.add_argument("--clip", default="psljax/world-small", help="VLM of the stores")
@@ -310,8 +332,11 @@ def main(argv=None):
     args = p.parse_args(argv)
     rows = table4_runs(args.runs, args.row)
     t5 = rows["psl"] if args.table5_runs is None else args.table5_runs
+    for stem in args.size_banks + [args.instance_bank] * bool(args.instance_bank):
+        if not any(glob.glob(os.path.join(r, "eval", f"*-sei-bank-{stem}.json")) for r in t5):
+            raise ValueError(f"support bank {stem!r}: no run of {t5} has an eval/<task>-sei-bank-{stem}.json report")
     text = report(rows, t5, args.gvs_store, args.no_gvs_store, args.clip, args.figures, args.notes,
-                  "python -m psljax.paper_report " + " ".join(argv))
+                  "python -m psljax.paper_report " + " ".join(argv), args.size_banks, args.instance_bank)
     if args.out:
         with open(args.out, "w") as f:
             f.write(text)

@@ -104,6 +104,12 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     big = tmp_path / "psl-s1" / "eval" / "objectnav-sei-bank-big.json"  # a bank too large to ship: its report's count
     big.write_text(json.dumps({"episodes": [ep("psl", 0, i, 1.0, "bed") for i in range(4)], "support_bank_members": 7}))
     assert paper_report.banks(runs).splitlines()[3].startswith("| big | 7 | not run | not run | 100.0 (")
+    lines = paper_report.claims(rows4, runs, ["random1k", "big"], "big").splitlines()
+    assert "- A larger support bank lifts InstanceNav text goals: big (7 members) over random1k (-) (SR): **not run**." in lines
+    assert any(x.startswith("- A larger support bank lifts ObjectNav goals: big (7 members) over random1k (-) (SR): "
+                            "**inconclusive**: 100.0") for x in lines)  # 100 % against 75 % on 4 episodes
+    assert any(x.startswith("- The run's own training bank beats the instance images big on ObjectNav goals (SR): "
+                            "**not run**") for x in lines)  # the runs have no objectnav-sei report left
 
 
 def test_paper_report_verdicts_follow_the_paired_interval():
