@@ -2,33 +2,35 @@
 PRR (perspective reward relaxation: extra pitch circles and the yaw-only reward).
 
 Rows with GVS but without PRR render their candidates at pitch 0 only, so they get as many yaws
-as PRR's circles hold views together (12 yaws x 3 pitches = 36 yaws at pitch 0) and keep the same
-10: GVS then selects 10 of 36 views in both, and the rows differ only in the pitch. PRR-off rows
+as the config's PRR circles hold views together and keep as many: at paper scale 12 yaws x 3
+pitches become 36 yaws at pitch 0, 10 kept (the navigator: 8 x 3 become 24, 4 kept), so GVS
+selects from as many candidates in both and the rows differ only in the pitch. PRR-off rows
 use the 'zson' reward, which measures the angle with the body rotation as habitat's AngleToGoal
 does, so that they differ from PRR only in the pitch term. Rows without GVS render ZSON's 4 views.
 """
-from psljax.goal_store import NUM_YAWS, PRR_PITCHES_DEG
-
 SPM_OFF = {"agent.kind": "zson"}
 GVS_OFF = {"store.gvs": False}
 PRR_OFF = {"store.pitches_deg": (0.0,), "env.reward_type": "zson"}
-SAME_CANDIDATES = {"store.num_yaws": NUM_YAWS * len(PRR_PITCHES_DEG)}  # GVS without PRR
 
 ABLATIONS = {
     "": {},                                                   # SPM + GVS + PRR: PSL
     "zson": {**SPM_OFF, **GVS_OFF, **PRR_OFF},                # none: the ZSON baseline
     "spm": {**GVS_OFF, **PRR_OFF},
-    "gvs": {**SPM_OFF, **PRR_OFF, **SAME_CANDIDATES},
-    "spm_gvs": {**PRR_OFF, **SAME_CANDIDATES},
+    "gvs": {**SPM_OFF, **PRR_OFF},                            # + as many candidates (apply_ablation)
+    "spm_gvs": {**PRR_OFF},                                   # + as many candidates
     "gvs_prr": {**SPM_OFF},                                   # the row the paper's text quotes
 }
 
 
 def apply_ablation(config, row: str):
-    """config with Table 4 row `row` applied (name suffixed); unknown rows are an error listing them."""
+    """config with Table 4 row `row` applied (name suffixed); unknown rows are an error listing them.
+    A row with GVS and without PRR gets num_yaws x len(pitches_deg) of the config's yaws at pitch 0."""
     if row not in ABLATIONS:
         raise ValueError(f"unknown ablation row {row!r}: one of {sorted(ABLATIONS)}")
-    config.update_from_flattened_dict(ABLATIONS[row])
+    overrides = dict(ABLATIONS[row])
+    if overrides.get("store.gvs", config.store.gvs) and overrides.get("env.reward_type") == "zson":
+        overrides["store.num_yaws"] = config.store.num_yaws * len(config.store.pitches_deg)
+    config.update_from_flattened_dict(overrides)
     if row:
         config.name = f"{config.name}-{row}"
     return config

@@ -7,7 +7,8 @@ run such as pretrained/navigator), each evaluated with eval.py on the same episo
 dropped. Fig. II comes from two goal-view stores of the same houses and goals, one built with GVS
 and one without (`python -m psljax.goal_store build ... [--no-gvs]`).
 
-  python -m psljax.paper_report --runs runs/paper --gvs-store gvs.npz --no-gvs-store zson.npz \
+  python -m psljax.paper_report --runs runs/paper [--row psl=pretrained/navigator] \
+      [--size-banks nav1000 nav10000] [--instance-bank iin] --gvs-store gvs.npz --no-gvs-store zson.npz \
       --out docs/RESULTS.md
 """
 from __future__ import annotations
