@@ -45,16 +45,22 @@ def bootstrap_ci(values: np.ndarray, num_samples: int = 2000, seed: int = 0,
 
 
 def read_episodes(run_dirs: Sequence[str], task_mode: str, method: str | None = None) -> dict:
-    """{'ids': episode ids (E,), 'category': (E,), metric: (R, E)} for `method` (default: the
-    run's own agent, the first method of each file) of every run's
-    eval/<task_mode>.json report; ValueError naming the file whose episodes differ."""
-    rows, ids, cats = {}, None, None
+    """{'ids': episode ids (E,), 'category': (E,), metric: (R, E), and the reports' 'max_steps' and
+    'success_distance' where they hold them} for `method` (default: the run's own agent, the first
+    method of each file) of every run's eval/<task_mode>.json report; ValueError naming the file
+    whose episodes or limits differ."""
+    rows, ids, cats, limits = {}, None, None, {}
     for run in run_dirs:
         path = os.path.join(run, "eval", f"{task_mode}.json")
         if not os.path.exists(path):
             raise FileNotFoundError(f"{path}: no such file (run `python eval.py --run {run} --task ...` first)")
         with open(path) as f:
-            lines = json.load(f)["episodes"]
+            report = json.load(f)
+        lines = report["episodes"]
+        for key in ("max_steps", "success_distance"):
+            if key in report and limits.setdefault(key, report[key]) != report[key]:
+                raise ValueError(f"{path}: {key} = {report[key]}, but {run_dirs[0]} has {limits[key]}: "
+                                 "every run must be evaluated alike")
         name = method or (lines[0]["method"] if lines else None)
         by_seed: dict[int, list] = {}
         for ep in lines:
@@ -71,7 +77,36 @@ def read_episodes(run_dirs: Sequence[str], task_mode: str, method: str | None = 
                                  "every run must be evaluated on the same dataset")
             for m in PERCENT + ("distance_to_goal", "num_steps"):
                 rows.setdefault(m, []).append([float(ep[m]) * (100.0 if m in PERCENT else 1.0) for ep in eps])
-    return {"ids": np.array(ids), "category": np.array(cats, dtype=object), **{m: np.array(v) for m, v in rows.items()}}
+    return {"ids": np.array(ids), "category": np.array(cats, dtype=object), **limits,
+            **{m: np.array(v) for m, v in rows.items()}}
+
+
+NEAR_MISS_M = 1.0  # a wrong STOP this far (m) beyond the success distance counts as a near miss
+
+
+def outcomes(data: dict) -> dict[str, np.ndarray]:
+    """How each episode ends, as (R, E) indicators in percent: 'success'; a STOP that fails,
+    within NEAR_MISS_M of the success distance ('near miss') or farther ('wrong STOP'); and
+    'time-out' (max_steps actions without success). An episode that ends with its last allowed
+    action counts as a time-out. Needs a report with max_steps and success_distance."""
+    if "max_steps" not in data or "success_distance" not in data:
+        raise ValueError("outcomes: the eval reports hold no max_steps / success_distance (re-run eval.py)")
+    success = data["success"] > 0
+    stopped = data["num_steps"] < data["max_steps"]
+    near = data["distance_to_goal"] <= data["success_distance"] + NEAR_MISS_M
+    cases = {"success": success, "near miss": ~success & stopped & near, "wrong STOP": ~success & stopped & ~near,
+             "time-out": ~success & ~stopped}
+    return {k: 100.0 * v for k, v in cases.items()}
+
+
+def outcome_table(data: dict) -> str:
+    """Markdown: the share of episodes (95 % CI) that ends each way (`outcomes`)."""
+    lines = [f"| how the episode ends (near miss: within {NEAR_MISS_M:g} m of the {data.get('success_distance')} m "
+             f"success distance) | % of episodes (95 % CI) |", "| --- | --- |"]
+    for name, v in outcomes(data).items():
+        mean, lo, hi = bootstrap_ci(v)
+        lines.append(f"| {name} | {mean:.1f} ({lo:.1f}-{hi:.1f}) |")
+    return "\n".join(lines)
 
 
 def table(data: dict, metrics: Sequence[str] = ("success", "spl"), per_category: bool = True) -> str:
@@ -99,8 +134,11 @@ def main(argv=None):
     p.add_argument("runs", nargs="+", help="run folders of one recipe (training seeds), evaluated alike")
     p.add_argument("--task", required=True, help="<task>-<goal_mode>, e.g. objectnav-sei or imagenav-image")
     p.add_argument("--method", default=None, help="row of the eval files (default: the run's agent)")
+    p.add_argument("--outcomes", action="store_true", help="also how the episodes end: success, near miss, "
+                                                            "wrong STOP, time-out")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    out = table(read_episodes(args.runs, args.task, args.method))
+    data = read_episodes(args.runs, args.task, args.method)
+    out = table(data) + ("\n\n" + outcome_table(data) if args.outcomes else "")
     print(out)
     return out
 

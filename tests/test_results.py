@@ -124,3 +124,32 @@ def test_paper_report_verdicts_follow_the_paired_interval():
     assert "unpaired" in paper_report.verdict("c", better[:2], worse)
     assert "**reproduced**" in paper_report.verdict_share("s", [0.6, 0.3], [1000, 1000])
     assert "**inconclusive**" in paper_report.verdict_share("s", [0.30, 0.29], [100, 100])
+
+
+def test_outcomes_split_every_episode_once(tmp_path):
+    """Each episode ends one way: success, a failed STOP near the goal or far from it, or a time-out
+    (a plain loop over the episodes is the reference)."""
+    rng = np.random.default_rng(3)
+    eps = [{"method": "psl", "seed": s, "episode_id": str(i), "category": None, "success": float(rng.random() < 0.3),
+            "spl": 0.0, "soft_spl": 0.0, "distance_to_goal": float(rng.uniform(0, 4)),
+            "num_steps": float(rng.choice([12, 40, 64])), "collisions": 0.0} for s in (0, 1) for i in range(50)]
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "imagenav-image.json").write_text(
+        json.dumps({"episodes": eps, "max_steps": 64, "success_distance": 1.0}))
+    data = results.read_episodes([str(tmp_path)], "imagenav-image")
+    got = {k: v.sum() / 100 for k, v in results.outcomes(data).items()}
+    want = {"success": 0, "near miss": 0, "wrong STOP": 0, "time-out": 0}
+    for e in eps:
+        if e["success"]:
+            want["success"] += 1
+        elif e["num_steps"] >= 64:
+            want["time-out"] += 1
+        else:
+            want["near miss" if e["distance_to_goal"] <= 2.0 else "wrong STOP"] += 1
+    assert got == pytest.approx(want) and sum(want.values()) == len(eps)
+    assert "| time-out | " in results.main([str(tmp_path), "--task", "imagenav-image", "--outcomes"])
+    other = tmp_path / "other"
+    (other / "eval").mkdir(parents=True)
+    (other / "eval" / "imagenav-image.json").write_text(json.dumps({"episodes": eps, "max_steps": 32}))
+    with pytest.raises(ValueError, match="max_steps = 32"):
+        results.read_episodes([str(tmp_path), str(other)], "imagenav-image")
