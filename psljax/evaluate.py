@@ -445,7 +445,8 @@ def _episode_rows(method: str, seed: int, prep: Prepared, idx, res: dict) -> lis
     rows = []
     for j, i in enumerate(idx):
         ep = prep.episodes[i]
-        row = {"method": method, "seed": seed, "episode_id": ep["episode_id"], "scene_id": ep["scene_id"]}
+        row = {"method": method, "seed": seed, "episode_id": ep["episode_id"], "scene_id": ep["scene_id"],
+               "start_distance": float(ep["info"]["geodesic_distance"])}
         if prep.categories is not None:
             row["category"] = prep.categories[i]
         row.update({m: float(res[m][j]) for m in METRICS})

@@ -77,6 +77,8 @@ def read_episodes(run_dirs: Sequence[str], task_mode: str, method: str | None = 
                                  "every run must be evaluated on the same dataset")
             for m in PERCENT + ("distance_to_goal", "num_steps"):
                 rows.setdefault(m, []).append([float(ep[m]) * (100.0 if m in PERCENT else 1.0) for ep in eps])
+            if all("start_distance" in ep for ep in eps):  # reports before 2026-12-22 lack it
+                rows.setdefault("start_distance", []).append([float(ep["start_distance"]) for ep in eps])
     return {"ids": np.array(ids), "category": np.array(cats, dtype=object), **limits,
             **{m: np.array(v) for m, v in rows.items()}}
 
@@ -86,14 +88,17 @@ NEAR_MISS_M = 1.0  # a wrong STOP this far (m) beyond the success distance count
 
 def outcomes(data: dict) -> dict[str, np.ndarray]:
     """How each episode ends, as (R, E) indicators in percent: 'success'; a STOP that fails,
-    within NEAR_MISS_M of the success distance ('near miss') or farther ('wrong STOP'); and
-    'time-out' (max_steps actions without success). An episode that ends with its last allowed
-    action counts as a time-out. Needs a report with max_steps and success_distance."""
+    within NEAR_MISS_M of the success distance and (where the reports hold start distances) nearer
+    the goal than the start ('near miss'), or else ('wrong STOP'); and 'time-out' (max_steps
+    actions without success). An episode that ends with its last allowed action counts as a
+    time-out. Needs reports with max_steps and success_distance."""
     if "max_steps" not in data or "success_distance" not in data:
         raise ValueError("outcomes: the eval reports hold no max_steps / success_distance (re-run eval.py)")
     success = data["success"] > 0
     stopped = data["num_steps"] < data["max_steps"]
     near = data["distance_to_goal"] <= data["success_distance"] + NEAR_MISS_M
+    if "start_distance" in data:
+        near &= data["distance_to_goal"] < data["start_distance"]
     cases = {"success": success, "near miss": ~success & stopped & near, "wrong STOP": ~success & stopped & ~near,
              "time-out": ~success & ~stopped}
     return {k: 100.0 * v for k, v in cases.items()}
@@ -101,8 +106,10 @@ def outcomes(data: dict) -> dict[str, np.ndarray]:
 
 def outcome_table(data: dict) -> str:
     """Markdown: the share of episodes (95 % CI) that ends each way (`outcomes`)."""
+    progress = (" and nearer than the start" if "start_distance" in data else
+                "; the reports hold no start distances, so a STOP near the start can count")
     lines = [f"| how the episode ends (near miss: within {NEAR_MISS_M:g} m of the {data.get('success_distance')} m "
-             f"success distance) | % of episodes (95 % CI) |", "| --- | --- |"]
+             f"success distance{progress}) | % of episodes (95 % CI) |", "| --- | --- |"]
     for name, v in outcomes(data).items():
         mean, lo, hi = bootstrap_ci(v)
         lines.append(f"| {name} | {mean:.1f} ({lo:.1f}-{hi:.1f}) |")

@@ -334,6 +334,8 @@ def test_every_task_and_goal_mode_end_to_end(run_dir, data_dir, task, goal_mode)
                              max_steps=MAX_STEPS, baselines=task == "objectnav" and goal_mode == "sei",
                              num_envs=NUM_ENVS, progress=False)
     mode = goal_mode or "image"
+    with gzip.open(data_dir / kind / "val.json.gz", "rt") as f:
+        dataset = json.load(f)["episodes"]
     path = os.path.join(run_dir, "eval", f"{task}-{mode}.json")
     saved = json.load(open(path))
     assert saved["checkpoint"] == 2 and saved["goal_mode"] == mode and saved["num_episodes"] == 4
@@ -345,6 +347,7 @@ def test_every_task_and_goal_mode_end_to_end(run_dir, data_dir, task, goal_mode)
         assert 0 <= o["success"]["mean"] <= 100 and 1 <= o["num_steps"]["mean"] <= MAX_STEPS
         rows = [r for r in saved["episodes"] if r["method"] == m]
         assert len(rows) == 4
+        assert [r["start_distance"] for r in rows] == [float(e["info"]["geodesic_distance"]) for e in dataset]
         np.testing.assert_allclose(np.mean([r["spl"] for r in rows]) * 100, saved["methods"][m]["overall"]["spl"]["mean"],
                                    atol=1e-4)
     if "forward" in methods:

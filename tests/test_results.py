@@ -132,7 +132,8 @@ def test_outcomes_split_every_episode_once(tmp_path):
     rng = np.random.default_rng(3)
     eps = [{"method": "psl", "seed": s, "episode_id": str(i), "category": None, "success": float(rng.random() < 0.3),
             "spl": 0.0, "soft_spl": 0.0, "distance_to_goal": float(rng.uniform(0, 4)),
-            "num_steps": float(rng.choice([12, 40, 64])), "collisions": 0.0} for s in (0, 1) for i in range(50)]
+            "num_steps": float(rng.choice([12, 40, 64])), "collisions": 0.0, "start_distance": float(rng.uniform(1, 3))}
+           for s in (0, 1) for i in range(50)]
     (tmp_path / "eval").mkdir()
     (tmp_path / "eval" / "imagenav-image.json").write_text(
         json.dumps({"episodes": eps, "max_steps": 64, "success_distance": 1.0}))
@@ -145,8 +146,16 @@ def test_outcomes_split_every_episode_once(tmp_path):
         elif e["num_steps"] >= 64:
             want["time-out"] += 1
         else:
-            want["near miss" if e["distance_to_goal"] <= 2.0 else "wrong STOP"] += 1
+            near = e["distance_to_goal"] <= 2.0 and e["distance_to_goal"] < e["start_distance"]
+            want["near miss" if near else "wrong STOP"] += 1
     assert got == pytest.approx(want) and sum(want.values()) == len(eps)
+    for e in eps:  # a report without start distances: any failed STOP within 2 m is a near miss
+        del e["start_distance"]
+    (tmp_path / "eval" / "imagenav-image.json").write_text(
+        json.dumps({"episodes": eps, "max_steps": 64, "success_distance": 1.0}))
+    old = results.outcomes(results.read_episodes([str(tmp_path)], "imagenav-image"))
+    assert old["near miss"].sum() / 100 == sum(not e["success"] and e["num_steps"] < 64 and e["distance_to_goal"] <= 2.0
+                                               for e in eps)
     assert "| time-out | " in results.main([str(tmp_path), "--task", "imagenav-image", "--outcomes"])
     other = tmp_path / "other"
     (other / "eval").mkdir(parents=True)
