@@ -581,3 +581,44 @@ def test_export_ships_the_policy_alone(tmp_path, run_dir, agent):
         np.testing.assert_array_equal(bank[k], want[k])
     with pytest.raises(ValueError, match="exists and is not empty"):
         export.export_policy(run_dir, out)
+
+
+def test_gate_stop_withholds_unlikely_stops():
+    """gate_stop redraws a STOP whose probability is below the gate from the other actions, in
+    their renormalised proportions (counted over 20,000 envs against NumPy), and leaves a policy
+    alone whose STOP clears the gate; the carry's previous action is the gated one."""
+    from envs.physics import NUM_ACTIONS, STOP
+    from psljax import categorical
+    probs = np.full(NUM_ACTIONS, 0.7 / (NUM_ACTIONS - 1))
+    probs[STOP] = 0.3
+    probs[(STOP + 1) % NUM_ACTIONS] += 0.05
+    probs /= probs.sum()
+    n = 20_000
+    logits = jnp.broadcast_to(jnp.log(jnp.asarray(probs, jnp.float32)), (n, NUM_ACTIONS))
+
+    def act(params, obs, carry, key, deterministic=False, aug_key=None):
+        a = categorical.mode(logits) if deterministic else categorical.sample(key, logits)
+        return a, carry.replace(prev_action=a), {"logits": logits}
+
+    def init_carry(b):
+        return policy_lib.PolicyCarry(None, jnp.zeros((b,), jnp.int32), jnp.ones((b,), bool))
+
+    inner = policy_lib.Policy(init_carry, act)
+    keys = jax.random.split(jax.random.key(0), n)
+    plain, _, _ = inner.act(None, None, init_carry(n), keys)
+    low, _, _ = policy_lib.gate_stop(inner, 0.2).act(None, None, init_carry(n), keys)
+    np.testing.assert_array_equal(np.asarray(low), np.asarray(plain))
+    gated, carry, _ = policy_lib.gate_stop(inner, 0.5).act(None, None, init_carry(n), keys)
+    gated = np.asarray(gated)
+    np.testing.assert_array_equal(np.asarray(carry.prev_action), gated)
+    np.testing.assert_array_equal(gated[np.asarray(plain) != STOP], np.asarray(plain)[np.asarray(plain) != STOP])
+    want = np.delete(probs, STOP) / (1 - probs[STOP])
+    got = np.delete(np.bincount(gated, minlength=NUM_ACTIONS), STOP) / n
+    assert (gated != STOP).all()
+    np.testing.assert_allclose(got, want, atol=4 * np.sqrt(want * (1 - want) / n).max())
+    logits = logits.at[:, STOP].add(10.0)  # act reads it: greedy picks STOP (p = 0.9999), below this gate
+    greedy, _, _ = policy_lib.gate_stop(inner, 0.99999).act(None, None, init_carry(n), keys, True)
+    best_other = max((a for a in range(NUM_ACTIONS) if a != STOP), key=lambda a: probs[a])
+    assert (np.asarray(greedy) == best_other).all()
+    with pytest.raises(ValueError, match="stop_min_prob"):
+        policy_lib.gate_stop(inner, 1.0)
