@@ -35,9 +35,6 @@ def parse_args(argv):
     p.add_argument("--num-envs", type=int, default=None, help="episodes per batch (default: all at once)")
     p.add_argument("--max-steps", type=int, default=None, help="default: the run's env.max_steps")
     p.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled, as the reference)")
-    p.add_argument("--stop-min-prob", type=float, default=0.0, metavar="P",
-                   help="withhold the agent's STOP while its probability is below P (a departure; give --tag "
-                        "to keep the default report)")
     p.add_argument("--videos", type=int, default=0, metavar="K", help="write K episodes as mp4 (gif without ffmpeg)")
     p.add_argument("--no-baselines", action="store_true", help="skip the random and forward-only rows")
     p.add_argument("--all-checkpoints", action="store_true", help="evaluate every checkpoint; mark the best")
@@ -48,8 +45,7 @@ def parse_args(argv):
     if not args.list_tasks and (not args.run or not args.task):
         p.error("--run and --task are required (or --list-tasks)")
     single = {"--checkpoint": args.checkpoint is not None, "--videos": args.videos, "--no-baselines": args.no_baselines,
-              "--split train": args.split != "val", "--support-bank": args.support_bank, "--tag": args.tag,
-              "--stop-min-prob": args.stop_min_prob}
+              "--split train": args.split != "val", "--support-bank": args.support_bank, "--tag": args.tag}
     ignored = [flag for flag, given in single.items() if given and args.all_checkpoints]
     if ignored:
         raise ValueError(f"--all-checkpoints runs on val without videos or baselines: drop {', '.join(ignored)}")
@@ -72,8 +68,7 @@ def main(argv=None):
               f"{out['best_file']}")
         return out
     report = evaluate.evaluate_run(args.run, args.task, checkpoint=args.checkpoint, videos=args.videos, split=args.split,
-                                   baselines=not args.no_baselines, support_bank=args.support_bank, tag=args.tag,
-                                   stop_min_prob=args.stop_min_prob, **common)
+                                   baselines=not args.no_baselines, support_bank=args.support_bank, tag=args.tag, **common)
     print(f"{report['table']}\ncheckpoint {report['checkpoint']} ({report['env_steps']} env steps), "
           f"{report['num_episodes']} episodes of {report['episodes_file']}; wrote {report['path']}")
     print("".join(f"video {v}\n" for v in report.get("videos", [])), end="")

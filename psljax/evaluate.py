@@ -502,14 +502,13 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
                  deterministic: bool = False, max_steps: int | None = None, videos: int = 0,
                  baselines: bool = True, cache_dir: str = ".cache", progress: bool = True,
                  split: str = "val", object_template: str | None = None, support_bank: str | None = None,
-                 tag: str = "", stop_min_prob: float = 0.0) -> dict:
+                 tag: str = "") -> dict:
     """`python eval.py`: evaluate a run's checkpoint on a task (and the random / forward-only
     reference rows on the same episodes); writes <run>/eval/<task>-<goal_mode>.json (summary and
     per-episode metrics; <task>-<goal_mode>-train.json for split 'train', see `default_episodes`;
     <task>-<goal_mode>-bank-<file stem>.json with another `support_bank` file, and -<tag> last when
     a tag is given, e.g. for another --episodes file),
-    .episodes.jsonl and `videos` mp4/gif files. stop_min_prob > 0: the agent's STOP is withheld
-    below that probability (`policy.gate_stop`; the baselines are unchanged). Every argument is checked before any file is
+    .episodes.jsonl and `videos` mp4/gif files. Every argument is checked before any file is
     touched, and each report replaces the previous one whole (temp file and rename). Returns the
     report."""
     import json
@@ -521,8 +520,6 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     from psljax import config_check
     if tag and not config_check.NAME.ok(tag):
         raise ValueError(f"--tag {tag!r}: must be {config_check.NAME.want}")
-    if not 0.0 <= stop_min_prob < 1.0:
-        raise ValueError(f"--stop-min-prob {stop_min_prob}: must lie in [0, 1)")
     if support_bank and goal_mode not in ("sei", "nearest"):
         raise ValueError(f"--support-bank: goal mode {goal_mode} of task {task} reads no support bank "
                          "(sei and nearest do)")
@@ -540,8 +537,7 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
     stem = os.path.join(out_dir, f"{task}-{goal_mode}{bank_tag}" + ("" if split == "val" else f"-{split}")
                         + (f"-{tag}" if tag else ""))
     name = str(run.agent_cfg.kind)
-    agent_policy = policy_lib.gate_stop(run.policy, float(stop_min_prob)) if stop_min_prob else run.policy
-    methods = {name: (agent_policy, run.params)}
+    methods = {name: (run.policy, run.params)}
     if baselines:
         methods.update({k: (p, None) for k, p in BASELINES.items()})
     summaries, results = run_methods(prep, methods, seeds=seeds, num_envs=num_envs, deterministic=deterministic,
@@ -553,7 +549,7 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
               "support_bank_members": int(sb.load_support_bank(support_bank).count) if support_bank else None,
               "env_steps": run.env_steps, "episodes_file": prep.episodes_path,
               "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
-              "deterministic": deterministic, "stop_min_prob": stop_min_prob, "max_steps": prep.settings.max_steps,
+              "deterministic": deterministic, "max_steps": prep.settings.max_steps,
               "success_distance": success_distance(task), "units": "success, spl, soft_spl in percent; "
               "distance_to_goal in m; num_steps in actions; each value mean and std over seeds",
               "methods": summaries, "episodes": per_episode}

@@ -22,7 +22,6 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from envs.physics import STOP
 from psljax import augment as augment_lib
 from psljax import categorical, networks
 from psljax.config_check import load_run_config
@@ -117,28 +116,6 @@ def make_policy(agent_cfg: networks.NetworkConfig, clip_fn: Callable | None = No
         return action, PolicyCarry(core, action, jnp.zeros_like(carry.first)), extras
 
     return Policy(init_carry, act, agent, prepare, inputs)
-
-
-@functools.lru_cache(maxsize=8)
-def gate_stop(policy: Policy, min_prob: float) -> Policy:
-    """`policy` with STOP withheld while its probability is below min_prob (an evaluation-time
-    departure, not the paper's): a STOP drawn then is redrawn from the other actions'
-    renormalised probabilities, so the action follows pi(a | a != STOP); greedy takes their
-    argmax. Cached, so that rollouts compiled for it are shared. extras are the inner policy's."""
-    if not 0.0 < min_prob < 1.0:
-        raise ValueError(f"stop_min_prob = {min_prob}: must lie in (0, 1)")
-
-    def act(params, obs, carry: PolicyCarry, key, deterministic: bool = False, aug_key=None):
-        action, new_carry, extras = policy.act(params, obs, carry, key, deterministic, aug_key)
-        logits = extras["logits"]
-        others = logits.at[..., STOP].set(-jnp.inf)
-        redraw_key = jax.random.fold_in(key, 1) if jnp.ndim(key) == 0 else jax.vmap(lambda k: jax.random.fold_in(k, 1))(key)
-        other = categorical.mode(others) if deterministic else categorical.sample(redraw_key, others)
-        withheld = (action == STOP) & (jax.nn.softmax(logits)[..., STOP] < min_prob)
-        action = jnp.where(withheld, other, action)
-        return action, new_carry.replace(prev_action=action), extras
-
-    return policy._replace(act=act)
 
 
 # ----------------------------------------------------------------------------------------------
