@@ -52,6 +52,7 @@ def base_config() -> ConfigDict:
         goal_seed=0,
         reward_type="psl",                 # psl: yaw-only angle terms (PRR); zson: full rotation
         angle_reward=TaskConfig.angle_reward,  # gated: 1[d_t <= 1](theta_{t-1} - theta_t) (ZSON); atg_fix
+        failed_stop_reward=TaskConfig.failed_stop_reward,  # <= 0: paid on a failed STOP (departure; envs.rewards)
         max_steps=TaskConfig.max_steps,
         image_size=128,                    # rendered square frame (px); CLIP resizes to its own size
         hfov_deg=CameraConfig.hfov_deg,

@@ -74,6 +74,7 @@ class TaskConfig:
     success_reward: float = 5.0       # gamma_suc
     angle_success_reward: float = 5.0
     slack_reward: float = -0.01       # -gamma_delay
+    failed_stop_reward: float = 0.0   # paid on a STOP that fails; 0 in ZSON and PSL (a departure if set)
     min_geodesic: float = 1.0         # m, ImageNav episode sampling
     max_geodesic: float = 10.0        # m
     angle_reward: str = "gated"       # ANGLE_REWARDS (envs.rewards docstring)
@@ -86,6 +87,7 @@ class TaskConfig:
                "in (0, 180]")
         _check(0 <= self.min_geodesic < self.max_geodesic, "task", "min_geodesic", self.min_geodesic,
                "in [0, max_geodesic)")
+        _check(self.failed_stop_reward <= 0, "task", "failed_stop_reward", self.failed_stop_reward, "<= 0 (a penalty)")
         _check(self.angle_reward in ANGLE_REWARDS, "task", "angle_reward", self.angle_reward,
                f"one of {ANGLE_REWARDS}")
 

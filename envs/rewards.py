@@ -2,6 +2,7 @@
 
 Per step t, with d the geodesic distance to the goal (m) and theta the angle to the goal view:
   r = 5*1[success] + 5*1[success and theta_t < 25 deg] + (d_{t-1} - d_t) + angle_t - 0.01
+      + failed_stop_reward * 1[STOP and not success]   (0 in ZSON and PSL; a departure when set)
 success = STOP called with d_t < 1 m (habitat's TrainSuccess: the success terms are paid on the STOP
 step, which ends the episode). The angle term has two forms (TaskConfig.angle_reward):
   "gated"   angle_t = 1[d_t <= 1 m] (theta_{t-1} - theta_t): REFERENCE.md's formula and ZSON's
@@ -26,7 +27,7 @@ from envs import metrics
 from envs.config import ANGLE_REWARDS, TaskConfig  # noqa: F401  (ANGLE_REWARDS re-exported)
 
 REWARD_TYPES = ("zson", "psl")
-REWARD_TERMS = ("success", "angle_success", "distance", "angle", "slack")
+REWARD_TERMS = ("success", "angle_success", "distance", "angle", "slack", "failed_stop")
 
 
 def check_reward_type(reward_type: str) -> str:
@@ -85,5 +86,6 @@ def imagenav_reward(task: TaskConfig, stop, distance, prev_distance, angle, prev
         "distance": jnp.asarray(prev_distance, jnp.float32) - distance,
         "angle": angle_term(distance, prev_distance, angle, prev_angle, task),
         "slack": jnp.full_like(succ, task.slack_reward),
+        "failed_stop": task.failed_stop_reward * (jnp.asarray(stop, jnp.float32) - succ),
     }
     return sum(terms.values()), terms

@@ -83,7 +83,7 @@ SCHEMA: dict[str, Rule] = {
     "env.houses": TEXT,  # its value: parse_houses
     "env.num_rooms": Rule("0 (drawn per house) or an integer in [2, 8]", lambda v: _is_int(v) and (v == 0 or 2 <= v <= 8)),
     "env.num_goals": POSITIVE, "env.goal_seed": integer(0), "env.reward_type": one_of(*REWARD_TYPES),
-    "env.angle_reward": one_of(*ANGLE_REWARDS),
+    "env.angle_reward": one_of(*ANGLE_REWARDS), "env.failed_stop_reward": number(hi=0),
     "env.max_steps": POSITIVE, "env.image_size": POSITIVE, "env.hfov_deg": number(0, 180, lo_open=True, hi_open=True),
     "env.min_geodesic": number(0), "env.max_geodesic": number(0, lo_open=True), "env.goal_rgb": BOOL,
     "env.goal_store": TEXT,
@@ -161,7 +161,8 @@ def validate(config, *, resumed: bool = False) -> None:
 
 # Keys added to the recipes after runs were made, each with the value that reproduces what runs
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
-ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "ppo.bc_coef": 0.0}
+ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "ppo.bc_coef": 0.0,
+              "env.failed_stop_reward": 0.0}
 
 
 def with_added_keys(data: dict) -> tuple[dict, list[str]]:

@@ -89,7 +89,8 @@ def test_reset_observations_and_episode(world, start):
     np.testing.assert_allclose(s.metrics["distance_to_goal"], d, atol=0.01)
     assert np.all((d >= TASK.min_geodesic - 0.01) & (d <= TASK.max_geodesic + 0.01))
     expected = {"success", "spl", "soft_spl", "distance_to_goal", "num_steps", "collisions",
-                "reward/success", "reward/angle_success", "reward/distance", "reward/angle", "reward/slack"}
+                "reward/success", "reward/angle_success", "reward/distance", "reward/angle", "reward/slack",
+                "reward/failed_stop"}
     assert expected <= set(s.metrics)
     assert {"truncation", "collided", "steps"} <= set(s.info)
 
@@ -124,7 +125,7 @@ def test_forward_motion_reward_and_path_length(world, start):
                                np.asarray(s0.metrics["distance_to_goal"]) - _host_distance(world, s1), atol=0.01)
     np.testing.assert_allclose(s1.metrics["reward/slack"], TASK.slack_reward)
     total = sum(np.asarray(s1.metrics[f"reward/{t}"]) for t in
-                ("success", "angle_success", "distance", "angle", "slack"))
+                ("success", "angle_success", "distance", "angle", "slack", "failed_stop"))
     np.testing.assert_allclose(s1.reward, total, atol=1e-6)
     # A moved agent stays on free floor.
     for i in np.flatnonzero(~collided):

@@ -82,9 +82,24 @@ def _reward(**kw):
 def test_far_move_terms():
     # 3 m away, moved 0.25 m closer, not stopping: distance progress and slack only.
     total, t = _reward(stop=False, distance=3.0, prev_distance=3.25, angle=0.5, prev_angle=0.9)
-    assert t == pytest.approx({"success": 0, "angle_success": 0, "distance": 0.25, "angle": 0, "slack": -0.01})
+    assert t == pytest.approx({"success": 0, "angle_success": 0, "distance": 0.25, "angle": 0, "slack": -0.01,
+                               "failed_stop": 0})
     assert total == pytest.approx(0.24)
     assert tuple(t) == rewards.REWARD_TERMS
+
+
+def test_failed_stop_reward_is_paid_on_a_failed_stop_only():
+    """failed_stop_reward (a departure, 0 by default) is paid on a STOP outside the success
+    distance, never on a successful STOP or a move; a positive value is refused."""
+    task = TaskConfig(failed_stop_reward=-2.0)
+    for stop, distance, want in ((True, 1.5, -2.0), (True, 0.5, 0.0), (False, 1.5, 0.0)):
+        total, t = rewards.imagenav_reward(task, stop=stop, distance=distance, prev_distance=distance,
+                                           angle=0.1, prev_angle=0.1)
+        base, _ = rewards.imagenav_reward(TASK, stop=stop, distance=distance, prev_distance=distance,
+                                          angle=0.1, prev_angle=0.1)
+        assert float(t["failed_stop"]) == want and float(total) == pytest.approx(float(base) + want)
+    with pytest.raises(ValueError, match="failed_stop_reward"):
+        TaskConfig(failed_stop_reward=1.0)
 
 
 def test_angle_term_inside_disc_and_on_entry():
