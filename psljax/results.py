@@ -79,6 +79,8 @@ def read_episodes(run_dirs: Sequence[str], task_mode: str, method: str | None = 
                 rows.setdefault(m, []).append([float(ep[m]) * (100.0 if m in PERCENT else 1.0) for ep in eps])
             if all("start_distance" in ep for ep in eps):  # reports before 2026-12-22 lack it
                 rows.setdefault("start_distance", []).append([float(ep["start_distance"]) for ep in eps])
+    if len(rows.get("start_distance", ())) != len(rows["success"]):  # some reports lack it: none have it
+        rows.pop("start_distance", None)
     return {"ids": np.array(ids), "category": np.array(cats, dtype=object), **limits,
             **{m: np.array(v) for m, v in rows.items()}}
 

@@ -156,6 +156,12 @@ def test_outcomes_split_every_episode_once(tmp_path):
     old = results.outcomes(results.read_episodes([str(tmp_path)], "imagenav-image"))
     assert old["near miss"].sum() / 100 == sum(not e["success"] and e["num_steps"] < 64 and e["distance_to_goal"] <= 2.0
                                                for e in eps)
+    newer = tmp_path / "newer"  # one report with start distances beside one without: neither's are used
+    (newer / "eval").mkdir(parents=True)
+    (newer / "eval" / "imagenav-image.json").write_text(json.dumps(
+        {"episodes": [dict(e, start_distance=9.0) for e in eps], "max_steps": 64, "success_distance": 1.0}))
+    mixed = results.read_episodes([str(tmp_path), str(newer)], "imagenav-image")
+    assert "start_distance" not in mixed and results.outcomes(mixed)["near miss"].shape == (4, 50)
     assert "| time-out | " in results.main([str(tmp_path), "--task", "imagenav-image", "--outcomes"])
     other = tmp_path / "other"
     (other / "eval").mkdir(parents=True)
