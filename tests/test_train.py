@@ -250,3 +250,25 @@ def test_training_benchmark_writes_its_figures(tmp_path, cache_dir):
     parts = [written[k] for k in ("env_step_s", "clip_s", "agent_forward_s", "ppo_epochs_s")]
     assert min(parts) >= 0 and written["clip_s"] > 0 and written["train_frames_per_s"] > 0
     assert sum(parts) <= 1.5 * written["update_s"] + 1e-3
+
+
+def test_training_benchmark_keeps_the_figures_of_a_cut_off_run(tmp_path, cache_dir, monkeypatch):
+    """A sweep's time limit that stops the benchmark during the env-only timing leaves the JSON
+    with the compile time and the training frames/s already measured, and nothing after them."""
+    from psljax import bench_train
+    calls, best = [], bench_train._best
+
+    def best_then_cut_off(fn, repeats):
+        calls.append(fn)
+        if len(calls) == 2:  # the env-only rollout, after the training chunk
+            raise KeyboardInterrupt
+        return best(fn, repeats)
+
+    monkeypatch.setattr(bench_train, "_best", best_then_cut_off)
+    out = tmp_path / "train.json"
+    with pytest.raises(KeyboardInterrupt):
+        bench_train.main(["--config=configs/tiny.py", "--repeats", "1", "--cache-dir", cache_dir,
+                          "--json", str(out), "--config.ppo.updates_per_chunk=1"])
+    written = json.loads(out.read_text())
+    assert written["compile_s"] > 0 and written["train_frames_per_s"] > 0 and written["build_s"] >= 0
+    assert "env_frames_per_s" not in written and "ppo_epochs_s" not in written
