@@ -26,8 +26,7 @@ from psljax import results
 
 # The paper's figures (SR / SPL, %), HM3D: Table 4 (InstanceNav image, InstanceNav text, ObjectNav)
 # and Table 5 (InstanceNav text goals).
-TABLE4_TASKS = (("instancenav_image-image", "ZSIN-image"), ("instancenav_text-sei", "ZSIN-text"),
-                ("objectnav-sei", "ObjectNav"))
+TABLE4_TASKS = (("instancenav_image", "ZSIN-image"), ("instancenav_text", "ZSIN-text"), ("objectnav", "ObjectNav"))
 TABLE4_PAPER = {
     "zson": ("-", "-", "-", (12.7, 6.5), (10.6, 6.5), (25.5, 12.6)),
     "spm": ("x", "-", "-", (19.5, 7.9), (13.0, 5.6), (33.7, 15.8)),
@@ -36,7 +35,12 @@ TABLE4_PAPER = {
     "gvs_prr": ("-", "x", "x", None, None, None),     # quoted in the paper's text: 10.8 ZSIN-image SR
     "psl": ("x", "x", "x", (22.0, 10.7), (16.5, 7.5), (42.4, 19.2)),
 }
-TABLE5_PAPER = {"sei": (16.5, 7.5), "text": (6.6, 2.7), "nearest": None}
+# Table 5's rows: (the Table 4 row whose agent, goal mode, support bank: None the run's own, "instance"
+# --instance-bank; the paper's InstanceNav text SR / SPL). The paper's ZSON agent without SEI is
+# Table 4's ZSON row; the nearest-member and PSL-over-IIN rows are ours.
+TABLE5_ROWS = (("zson", "sei", "instance", (11.1, 5.4)), ("zson", "sei", None, (12.4, 6.6)),
+               ("zson", "text", None, (10.6, 6.5)), ("psl", "text", None, (6.6, 2.7)),
+               ("psl", "nearest", None, None), ("psl", "sei", "instance", None), ("psl", "sei", None, (16.5, 7.5)))
 TABLE5_LABEL = {"sei": "SEI (Eq. 3 over the support bank)", "text": "raw text embedding (no SEI)",
                 "nearest": "nearest bank member"}
 
@@ -64,10 +68,31 @@ def evaluated(runs: list[str], task_mode: str) -> list[str]:
     return [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
 
 
+def method_report(runs: list[str], task: str, tag: str = "") -> str:
+    """The report name '<task>-<goal mode><tag>' of `task` in the runs' own method's protocol: the
+    goal mode eval.py gives their agent kind by default (`tasks.check_task`: the raw text embedding
+    for ZSON, SEI otherwise); ValueError when the runs hold more than one method."""
+    from psljax.evaluate import run_agent_kind
+    from psljax.tasks import check_task
+    kinds = {run_agent_kind(r) for r in runs}
+    if len(kinds) > 1:
+        raise ValueError(f"{runs}: agent kinds {sorted(map(str, kinds))}; the runs of one row hold one method")
+    return f"{task}-{check_task(task, None, kinds.pop() if kinds else None)}{tag}"
+
+
+def episodes(runs: list[str], task_mode: str, metric: str = "success") -> tuple[np.ndarray | None, list | None]:
+    """((seed rows, episodes) of `metric` (percent) over the runs that have that evaluation, the
+    episodes' keys (`results.episode_key`)); (None, None) if none has it."""
+    have = evaluated(runs, task_mode)
+    if not have:
+        return None, None
+    data = results.read_episodes(have, task_mode)
+    return data[metric], data["episodes"]
+
+
 def matrix(runs: list[str], task_mode: str, metric: str = "success") -> np.ndarray | None:
     """(seed rows, episodes) of `metric` (percent) over the runs that have that evaluation; None if none."""
-    have = evaluated(runs, task_mode)
-    return results.read_episodes(have, task_mode)[metric] if have else None
+    return episodes(runs, task_mode, metric)[0]
 
 
 def cell(runs: list[str], task_mode: str, metric: str) -> tuple[str, tuple | None]:
@@ -85,6 +110,7 @@ def _paper(v) -> str:
 
 
 def table4(rows: dict[str, list[str]]) -> str:
+    """Table 4 on `rows`; each row's text goals in its method's protocol (`method_report`)."""
     head = ("| row | SPM | GVS | PRR | " + " | ".join(f"{lab} SR (ours) | {lab} SPL (ours) | {lab} paper SR / SPL"
                                                      for _, lab in TABLE4_TASKS) + " |")
     lines = [head, "|" + " --- |" * (4 + 3 * len(TABLE4_TASKS))]
@@ -92,20 +118,28 @@ def table4(rows: dict[str, list[str]]) -> str:
         runs = rows[row]
         cells = []
         for (task, _), ref in zip(TABLE4_TASKS, paper):
-            cells += [cell(runs, task, "success")[0], cell(runs, task, "spl")[0], _paper(ref)]
+            report = method_report(runs, task)
+            cells += [cell(runs, report, "success")[0], cell(runs, report, "spl")[0], _paper(ref)]
         lines.append(f"| {row} | {spm} | {gvs} | {prr} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def table5(runs: list[str]) -> str:
-    """Table 5 on `runs` (training seeds of one PSL recipe): InstanceNav and ObjectNav text goals by
-    goal mode."""
-    lines = ["| goal embedding of the text goal | InstanceNav text SR % | SPL % | paper SR / SPL | "
-             "ObjectNav SR % | SPL % |", "| --- | --- | --- | --- | --- | --- |"]
-    for mode, ref in TABLE5_PAPER.items():
-        inst, obj = f"instancenav_text-{mode}", f"objectnav-{mode}"
-        lines.append(f"| {TABLE5_LABEL[mode]} | {cell(runs, inst, 'success')[0]} | {cell(runs, inst, 'spl')[0]} | "
-                     f"{_paper(ref)} | {cell(runs, obj, 'success')[0]} | {cell(runs, obj, 'spl')[0]} |")
+def table5(rows: dict[str, list[str]], instance_bank: str | None = None) -> str:
+    """Table 5 in the paper's layout (TABLE5_ROWS) on the runs of `rows` ('zson' and 'psl'):
+    InstanceNav and ObjectNav text goals by agent, goal mode and support bank."""
+    lines = ["| agent | goal embedding of the text goal | support bank | members | InstanceNav text SR % | SPL % | "
+             "paper SR / SPL | ObjectNav SR % | SPL % |", "|" + " --- |" * 9]
+    for row, mode, bank, ref in TABLE5_ROWS:
+        stem = instance_bank if bank == "instance" else None
+        if bank == "instance" and not stem:
+            continue
+        runs, tag = rows[row], f"-bank-{stem}" if stem else ""
+        support = "-" if mode == "text" else stem or "the run's own (lambda 0.8, training goal views)"
+        size = "-" if mode == "text" else _bank_size(runs, stem)
+        inst, obj = f"instancenav_text-{mode}{tag}", f"objectnav-{mode}{tag}"
+        lines.append(f"| {row.upper()} | {TABLE5_LABEL[mode]} | {support} | {size} | {cell(runs, inst, 'success')[0]} | "
+                     f"{cell(runs, inst, 'spl')[0]} | {_paper(ref)} | {cell(runs, obj, 'success')[0]} | "
+                     f"{cell(runs, obj, 'spl')[0]} |")
     return "\n".join(lines)
 
 
@@ -149,24 +183,31 @@ def _bank_size(runs: list[str], stem: str | None) -> str:
 UNSEEN_PAPER = {"psl": (18.9, 6.4), "zson": (7.6, 3.6)}  # Supp. Table IV, MP3D, 15 unseen categories
 
 
-def unseen(runs: list[str]) -> str:
-    """Supp. Table IV in our world: ObjectNav (SEI) on the 6 GVS categories and on the categories
-    outside that list (`eval.py --episodes <python -m envs.episodes --categories unseen> --tag
-    unseen`), with the random policy on the same episodes, then the unseen rows per category."""
-    lines = ["| ObjectNav episodes | SR % | SPL % | random SR % | paper PSL SR / SPL (MP3D) |", "| --- | --- | --- | --- | --- |"]
-    for label, task, ref in (("the 6 GVS categories", "objectnav-sei", None),
-                             ("categories outside the GVS list", "objectnav-sei-unseen", UNSEEN_PAPER["psl"])):
-        have = evaluated(runs, task)
-        rand = "-"
-        if have:
-            try:
-                mean, lo, hi = results.bootstrap_ci(results.read_episodes(have, task, "random")["success"])
-                rand = f"{mean:.1f} ({lo:.1f}-{hi:.1f})"
-            except ValueError:  # evaluated with --no-baselines
-                pass
-        lines.append(f"| {label} | {cell(runs, task, 'success')[0]} | {cell(runs, task, 'spl')[0]} | {rand} | "
-                     f"{_paper(ref)} |")
-    return "\n".join(lines + per_category(runs, "objectnav-sei-unseen", "Per category (unseen)"))
+def unseen(rows: dict[str, list[str]]) -> str:
+    """Supp. Table IV in our world: ObjectNav of the 'psl' and 'zson' rows' runs, each in its
+    method's protocol, on the 6 GVS categories and on the categories outside that list (`eval.py
+    --episodes <python -m envs.episodes --categories unseen> --tag unseen`), with the random policy
+    on the same episodes, then the unseen rows per category."""
+    lines = ["| agent | ObjectNav episodes | SR % | SPL % | random SR % | paper SR / SPL (MP3D) |",
+             "|" + " --- |" * 6]
+    tables = []
+    for row in ("zson", "psl"):
+        runs = rows[row]
+        for label, task, ref in (("the 6 GVS categories", method_report(runs, "objectnav"), None),
+                                 ("categories outside the GVS list", method_report(runs, "objectnav", "-unseen"),
+                                  UNSEEN_PAPER[row])):
+            have = evaluated(runs, task)
+            rand = "-"
+            if have:
+                try:
+                    mean, lo, hi = results.bootstrap_ci(results.read_episodes(have, task, "random")["success"])
+                    rand = f"{mean:.1f} ({lo:.1f}-{hi:.1f})"
+                except ValueError:  # evaluated with --no-baselines
+                    pass
+            lines.append(f"| {row.upper()} | {label} | {cell(runs, task, 'success')[0]} | {cell(runs, task, 'spl')[0]} | "
+                         f"{rand} | {_paper(ref)} |")
+        tables += per_category(runs, method_report(runs, "objectnav", "-unseen"), f"Per category (unseen), {row.upper()}")
+    return "\n".join(lines + tables)
 
 
 def per_category(runs: list[str], task_mode: str, title: str) -> list[str]:
@@ -210,32 +251,49 @@ def verdict_share(claim: str, p: list[float], totals: list[int]) -> str:
 TEXT_TASKS = (("instancenav_text", "InstanceNav text"), ("objectnav", "ObjectNav"))
 
 
+def compare(claim: str, better: tuple[list[str], str], worse: tuple[list[str], str]) -> str:
+    """`verdict` on two (runs, report name) evaluations; ValueError when both exist but hold other
+    episodes (another dataset, or another order), which no pairing or interval can compare."""
+    (a, a_eps), (b, b_eps) = episodes(*better), episodes(*worse)
+    if a is not None and b is not None and a_eps != b_eps:
+        raise ValueError(f"{claim}: {better[1]} of {better[0]} and {worse[1]} of {worse[0]} hold other episodes; "
+                         "evaluate both on the same dataset (eval.py --episodes)")
+    return verdict(claim, a, b)
+
+
 def claims(rows: dict[str, list[str]], table5_runs: list[str], size_banks: list[str] = (),
            instance_bank: str | None = None) -> str:
-    """The verdict lines: Table 4's claims on `rows`, Table 5's on `table5_runs`; with `size_banks`
-    (bank stems from small to large) Supp. Fig. VI's, each bank over the one before it; with
-    `instance_bank` (the stem of the val houses' instance images) Table 5's, that the run's own
-    training bank does at least as well (the paper: 12.4 against 11.1 SR)."""
-    sr = lambda row, task: matrix(rows[row], task)  # noqa: E731
+    """The verdict lines: Table 4's claims on `rows` (text goals in each row's method's protocol),
+    Table 5's on `table5_runs` (PSL) and the 'zson' row; with `size_banks` (bank stems from small to
+    large) Supp. Fig. VI's, each bank over the one before it; with `instance_bank` (the stem of the
+    val houses' instance images) Table 5's, that each agent's own training bank does at least as
+    well (the paper, on the ZSON agent: 12.4 against 11.1 SR)."""
+    row = lambda name, task, tag="": (rows[name], method_report(rows[name], task, tag))  # noqa: E731
+    t5 = lambda task_mode: (table5_runs, task_mode)  # noqa: E731
+    zson = lambda task_mode: (rows["zson"], task_mode)  # noqa: E731
     image = TABLE4_TASKS[0][0]
-    lines = [verdict(f"PSL beats ZSON on {label} (SR)", sr("psl", task), sr("zson", task)) for task, label in TABLE4_TASKS]
-    lines += [verdict(f"{name} alone adds to ZSON (ZSIN-image SR)", sr(row, image), sr("zson", image))
-              for row, name in (("spm", "SPM"), ("gvs", "GVS"))]
-    lines.append(verdict("PRR adds to SPM+GVS (ZSIN-image SR)", sr("psl", image), sr("spm_gvs", image)))
-    lines.append(verdict("PSL beats ZSON on ObjectNav categories outside the GVS list (SR)",
-                         sr("psl", "objectnav-sei-unseen"), sr("zson", "objectnav-text-unseen")))
-    lines += [verdict(f"SEI lifts {label} goals over the raw text embedding (SR)",
-                      matrix(table5_runs, f"{task}-sei"), matrix(table5_runs, f"{task}-text"))
+    lines = [compare(f"PSL beats ZSON on {label} (SR)", row("psl", task), row("zson", task)) for task, label in TABLE4_TASKS]
+    lines += [compare(f"{name} alone adds to ZSON (ZSIN-image SR)", row(r, image), row("zson", image))
+              for r, name in (("spm", "SPM"), ("gvs", "GVS"))]
+    lines.append(compare("PRR adds to SPM+GVS (ZSIN-image SR)", row("psl", image), row("spm_gvs", image)))
+    lines.append(compare("PSL beats ZSON on ObjectNav categories outside the GVS list (SR)",
+                         row("psl", "objectnav", "-unseen"), row("zson", "objectnav", "-unseen")))
+    lines += [compare(f"SEI lifts {label} goals over the raw text embedding (SR)", t5(f"{task}-sei"), t5(f"{task}-text"))
               for task, label in TEXT_TASKS]
+    lines += [compare(f"SEI lifts the ZSON agent's {label} goals over its raw text embedding (SR)",
+                      zson(f"{task}-sei"), zson(f"{task}-text")) for task, label in TEXT_TASKS]
+    lines += [compare(f"PSL with SEI beats the ZSON agent with SEI on {label} goals (SR)",
+                      t5(f"{task}-sei"), zson(f"{task}-sei")) for task, label in TEXT_TASKS]
     for small, large in zip(size_banks, size_banks[1:]):
         sizes = f"{large} ({_bank_size(table5_runs, large)} members) over {small} ({_bank_size(table5_runs, small)})"
-        lines += [verdict(f"A larger support bank lifts {label} goals: {sizes} (SR)",
-                          matrix(table5_runs, f"{task}-sei-bank-{large}"), matrix(table5_runs, f"{task}-sei-bank-{small}"))
+        lines += [compare(f"A larger support bank lifts {label} goals: {sizes} (SR)",
+                          t5(f"{task}-sei-bank-{large}"), t5(f"{task}-sei-bank-{small}"))
                   for task, label in TEXT_TASKS]
     if instance_bank:
-        lines += [verdict(f"The run's own training bank beats the instance images {instance_bank} on {label} goals (SR)",
-                          matrix(table5_runs, f"{task}-sei"), matrix(table5_runs, f"{task}-sei-bank-{instance_bank}"))
-                  for task, label in TEXT_TASKS]
+        for agent, runs in (("PSL", t5), ("ZSON", zson)):
+            lines += [compare(f"The {agent} run's own training bank beats the instance images {instance_bank} "
+                              f"on {label} goals (SR)", runs(f"{task}-sei"), runs(f"{task}-sei-bank-{instance_bank}"))
+                      for task, label in TEXT_TASKS]
     return "\n".join(lines)
 
 
@@ -285,14 +343,22 @@ directions of the claims are comparable, not the values.
 """
 
 
+TABLE4_NOTE = ("Text goals follow each row's method, as eval.py does by default: the raw text embedding "
+               "for the rows without SPM (the ZSON agent), SEI over the run's own bank for the rows with it. "
+               "Table 5 gives both agents in both modes.")
+
+
 def report(rows: dict[str, list[str]], table5_runs: list[str], gvs_store: str | None, no_gvs_store: str | None,
            clip_name: str, figures: str, notes: str | None, command: str, size_banks: list[str] = (),
            instance_bank: str | None = None) -> str:
-    parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", table4(rows),
-             *per_category(rows["psl"], "objectnav-sei", "Per category, ObjectNav, the psl row"), "",
-             f"## Table 5: goal embeddings of text goals ({', '.join(table5_runs) or 'no runs'})",
-             table5(table5_runs), "", "## Support banks: Table 5's support sets and Supp. Fig. VI's bank sizes",
-             banks(table5_runs), "", "## Unseen categories: Supp. Table IV", unseen(table5_runs), ""]
+    t5_rows = {**rows, "psl": table5_runs}
+    parts = [HEADER, "## Table 4: SPM, GVS and PRR (SR and SPL %)", TABLE4_NOTE, "", table4(rows)]
+    for name in TABLE4_PAPER:
+        parts += per_category(rows[name], method_report(rows[name], "objectnav"), f"Per category, ObjectNav, the {name} row")
+    parts += ["", "## Table 5: goal embeddings of text goals (InstanceNav text goals, and ObjectNav beside them)",
+              f"PSL: {', '.join(table5_runs) or 'no runs'}; ZSON: {', '.join(rows['zson']) or 'no runs'}.", "",
+              table5(t5_rows, instance_bank), "", "## Support banks: Table 5's support sets and Supp. Fig. VI's bank sizes",
+              banks(table5_runs), "", "## Unseen categories: Supp. Table IV", unseen(t5_rows), ""]
     fig_claim = None
     if gvs_store and no_gvs_store:
         from psljax import experiment  # noqa: F401  (registers the offline VLMs)

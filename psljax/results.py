@@ -44,11 +44,16 @@ def bootstrap_ci(values: np.ndarray, num_samples: int = 2000, seed: int = 0,
     return float(v.mean()), float(low), float(high)
 
 
+def episode_key(ep: dict) -> tuple[str, str]:
+    """An episode row's identity across reports: (episode id, scene id; '' in reports without it)."""
+    return str(ep["episode_id"]), str(ep.get("scene_id", ""))
+
+
 def read_episodes(run_dirs: Sequence[str], task_mode: str, method: str | None = None) -> dict:
-    """{'ids': episode ids (E,), 'category': (E,), metric: (R, E), and the reports' 'max_steps' and
-    'success_distance' where they hold them} for `method` (default: the run's own agent, the first
-    method of each file) of every run's eval/<task_mode>.json report; ValueError naming the file
-    whose episodes or limits differ."""
+    """{'ids': episode ids (E,), 'episodes': their `episode_key`s, 'category': (E,), metric: (R, E),
+    and the reports' 'max_steps' and 'success_distance' where they hold them} for `method`
+    (default: the run's own agent, the first method of each file) of every run's
+    eval/<task_mode>.json report; ValueError naming the file whose episodes or limits differ."""
     rows, ids, cats, limits = {}, None, None, {}
     for run in run_dirs:
         path = os.path.join(run, "eval", f"{task_mode}.json")
@@ -69,7 +74,7 @@ def read_episodes(run_dirs: Sequence[str], task_mode: str, method: str | None = 
         if not by_seed:
             raise ValueError(f"{path}: no episodes of method {name!r}")
         for seed, eps in sorted(by_seed.items()):
-            these = [str(ep["episode_id"]) for ep in eps]
+            these = [episode_key(ep) for ep in eps]
             if ids is None:
                 ids, cats = these, [ep.get("category") for ep in eps]
             elif these != ids:
@@ -81,8 +86,8 @@ def read_episodes(run_dirs: Sequence[str], task_mode: str, method: str | None = 
                 rows.setdefault("start_distance", []).append([float(ep["start_distance"]) for ep in eps])
     if len(rows.get("start_distance", ())) != len(rows["success"]):  # some reports lack it: none have it
         rows.pop("start_distance", None)
-    return {"ids": np.array(ids), "category": np.array(cats, dtype=object), **limits,
-            **{m: np.array(v) for m, v in rows.items()}}
+    return {"ids": np.array([i for i, _ in ids]), "episodes": ids, "category": np.array(cats, dtype=object),
+            **limits, **{m: np.array(v) for m, v in rows.items()}}
 
 
 NEAR_MISS_M = 1.0  # a wrong STOP this far (m) beyond the success distance counts as a near miss

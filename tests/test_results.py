@@ -82,8 +82,11 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     cats = paper_report.per_category(runs, "instancenav_text-sei", "By category")
     assert cats[1] == "By category:" and "| bed | 4 | 75.0 (" in cats[3]  # both seeds' rows of the 4 episodes
     assert paper_report.per_category(runs, "objectnav-sei", "By category") == []
-    t5 = paper_report.table5(runs)
-    assert "| SEI (Eq. 3 over the support bank) | 75.0 (" in t5 and "| raw text embedding (no SEI) | not run |" in t5
+    t5 = paper_report.table5({"psl": runs, "zson": []}).splitlines()
+    assert t5[-1].startswith("| PSL | SEI (Eq. 3 over the support bank) | the run's own") and "| 75.0 (" in t5[-1]
+    assert t5[2].startswith("| ZSON | SEI (Eq. 3 over the support bank) | the run's own (lambda 0.8, training goal "
+                            "views) | - | not run | not run | 12.4 / 6.6 |")  # no instance bank named: no IIN rows
+    assert any(x.startswith("| PSL | raw text embedding (no SEI) | - | - | not run |") for x in t5)
     t4 = paper_report.table4(paper_report.table4_runs(str(tmp_path)))
     assert t4.count("not run") == 5 * 6 + 4  # five rows with no runs, and psl without its 2 other tasks
     shipped = tmp_path / "shipped"  # a run folder outside --runs, named for the zson row
@@ -108,8 +111,34 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     assert "- A larger support bank lifts InstanceNav text goals: big (7 members) over random1k (-) (SR): **not run**." in lines
     assert any(x.startswith("- A larger support bank lifts ObjectNav goals: big (7 members) over random1k (-) (SR): "
                             "**inconclusive**: 100.0") for x in lines)  # 100 % against 75 % on 4 episodes
-    assert any(x.startswith("- The run's own training bank beats the instance images big on ObjectNav goals (SR): "
+    assert any(x.startswith("- The PSL run's own training bank beats the instance images big on ObjectNav goals (SR): "
                             "**not run**") for x in lines)  # the runs have no objectnav-sei report left
+
+
+def test_paper_report_reads_each_row_in_its_methods_protocol(tmp_path):
+    """A ZSON run (config agent.kind 'zson') fills its text columns from its raw-text reports, as
+    eval.py evaluates it by default; a PSL run from SEI. A row mixing the two methods, and a claim
+    over reports of other episodes, are errors rather than numbers."""
+    from psljax import paper_report
+    zson, psl = tmp_path / "zson-s0", tmp_path / "psl-s0"
+    write_report(zson, [ep("zson", 0, i, float(i == 0), "bed") for i in range(4)])
+    (zson / "eval" / "objectnav-sei.json").rename(zson / "eval" / "objectnav-text.json")
+    (zson / "config.json").write_text(json.dumps({"agent": {"kind": "zson"}}))
+    write_report(psl, [ep("psl", 0, i, 1.0, "bed") for i in range(4)])
+    rows = paper_report.table4_runs(str(tmp_path))
+    assert paper_report.method_report(rows["zson"], "objectnav") == "objectnav-text"
+    assert paper_report.method_report(rows["psl"], "objectnav", "-unseen") == "objectnav-sei-unseen"
+    assert paper_report.method_report(rows["zson"], "instancenav_image") == "instancenav_image-image"
+    table = paper_report.table4(rows)
+    assert "| zson | - | - | - | not run | not run | 12.7 / 6.5 | not run | not run | 10.6 / 6.5 | 25.0 (" in table
+    line = paper_report.claims(rows, rows["psl"]).splitlines()[2]
+    assert line.startswith("- PSL beats ZSON on ObjectNav (SR): **reproduced**: 100.0") and "difference +75.0" in line
+    with pytest.raises(ValueError, match="agent kinds"):
+        paper_report.method_report([str(zson), str(psl)], "objectnav")
+    report = psl / "eval" / "objectnav-sei.json"  # the same ids in other scenes: another dataset
+    report.write_text(json.dumps({"episodes": [{**ep("psl", 0, i, 1.0, "bed"), "scene_id": 7} for i in range(4)]}))
+    with pytest.raises(ValueError, match="hold other episodes"):
+        paper_report.claims(rows, rows["psl"])
 
 
 def test_paper_report_verdicts_follow_the_paired_interval():
