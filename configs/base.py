@@ -53,12 +53,16 @@ def base_config() -> ConfigDict:
         reward_type="psl",                 # psl: yaw-only angle terms (PRR); zson: full rotation
         angle_reward=TaskConfig.angle_reward,  # gated: 1[d_t <= 1](theta_{t-1} - theta_t) (ZSON); atg_fix
         failed_stop_reward=TaskConfig.failed_stop_reward,  # <= 0: paid on a failed STOP (departure; envs.rewards)
+        success_distance=TaskConfig.success_distance,  # m, training's STOP radius; eval keeps the dataset's (1 m)
         max_steps=TaskConfig.max_steps,
         image_size=128,                    # rendered square frame (px); CLIP resizes to its own size
         hfov_deg=CameraConfig.hfov_deg,
         min_geodesic=TaskConfig.min_geodesic, max_geodesic=TaskConfig.max_geodesic,
         goal_rgb=False,                    # render the goal image: agents that read it (layout_only, early fusion) need it
         goal_store="",                     # .npz from `python -m psljax.goal_store build`; "" builds one
+        # House curriculum (a departure; off in ZSON and PSL): episodes come from the first
+        # curriculum_houses houses of env.houses until curriculum_steps env steps, then from all.
+        curriculum_houses=0, curriculum_steps=0,
     ))
     c.store = ConfigDict(dict(
         gvs=True,                          # entropy-minimised goal view selection (paper Eq. 1)

@@ -134,15 +134,20 @@ class ImageNavSampler:
     """Training's episode source: ImageNav episodes drawn on device (module docstring).
 
     space: the houses' EpisodeSpace (goal pool, distance fields, start cells); goal_views: the
-    goal-view table of its pool goals.
+    goal-view table of its pool goals; num_open: episodes are drawn from houses 0..num_open-1
+    only (a curriculum stage; static, so a new stage is a new program), 0 for all S houses.
     """
 
     space: EpisodeSpace
     goal_views: GoalViews
+    num_open: int = flax.struct.field(pytree_node=False, default=0)
 
     def check(self, num_houses: int) -> None:
         if self.space.num_houses != num_houses:
             raise ValueError(f"the episode space has {self.space.num_houses} houses, the world {num_houses}")
+        if not 0 <= self.num_open <= num_houses:
+            raise ValueError(f"ImageNavSampler.num_open = {self.num_open}: must be in [0, {num_houses}] "
+                             f"(0 opens every house)")
         check_goal_views(self.goal_views, num_houses, self.space.num_goals)
 
     @property
@@ -150,9 +155,9 @@ class ImageNavSampler:
         return int(self.goal_views.embedding.shape[-1])
 
     def sample(self, key, task: TaskConfig) -> EpisodeStart:
-        """A house, a start pose in the task's geodesic range and one valid view of a pool goal."""
+        """An open house, a start pose in the task's geodesic range and one valid view of a pool goal."""
         k_house, k_episode, k_view = jax.random.split(key, 3)
-        house = jax.random.randint(k_house, (), 0, self.space.num_houses)
+        house = jax.random.randint(k_house, (), 0, self.num_open or self.space.num_houses)
         xy, yaw, goal, _ = goal_pools.sample_imagenav_episode(k_episode, self.space, house,
                                                             task.min_geodesic, task.max_geodesic)
         gv = self.goal_views
@@ -378,6 +383,13 @@ class NavEnv(brax.envs.base.Env):
         env.reward_type, env.task, env.agent, env.camera, env.goal_rgb, env.expert_action, options, env.auto_reset = static
         env.render_options = dict(options)
         return env
+
+    def with_open_houses(self, num_open: int) -> "NavEnv":
+        """A copy whose training sampler draws episodes from houses 0..num_open-1 only (0: every
+        house): a stage of a house curriculum. Raises ValueError outside [0, S]."""
+        source = self.source.replace(num_open=int(num_open))
+        source.check(self.houses.num_houses)
+        return self.replace(source=source)
 
     def replace(self, **changes) -> "NavEnv":
         """A copy with some attributes changed (e.g. `auto_reset=False`), sharing the arrays."""

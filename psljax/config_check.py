@@ -84,9 +84,9 @@ SCHEMA: dict[str, Rule] = {
     "env.num_rooms": Rule("0 (drawn per house) or an integer in [2, 8]", lambda v: _is_int(v) and (v == 0 or 2 <= v <= 8)),
     "env.num_goals": POSITIVE, "env.goal_seed": integer(0), "env.reward_type": one_of(*REWARD_TYPES),
     "env.angle_reward": one_of(*ANGLE_REWARDS), "env.failed_stop_reward": number(hi=0),
-    "env.max_steps": POSITIVE, "env.image_size": POSITIVE, "env.hfov_deg": number(0, 180, lo_open=True, hi_open=True),
+    "env.success_distance": number(0, lo_open=True), "env.max_steps": POSITIVE, "env.image_size": POSITIVE, "env.hfov_deg": number(0, 180, lo_open=True, hi_open=True),
     "env.min_geodesic": number(0), "env.max_geodesic": number(0, lo_open=True), "env.goal_rgb": BOOL,
-    "env.goal_store": TEXT,
+    "env.goal_store": TEXT, "env.curriculum_houses": integer(0), "env.curriculum_steps": integer(0),
     "store.gvs": BOOL, "store.pitches_deg": sequence(number(-90, 90), min_len=1), "store.num_yaws": POSITIVE,
     "store.num_keep": POSITIVE, "store.image_size": integer(8),
     "store.temperature": Rule("0 (the CLIP's logit scale) or a finite number > 0", lambda v: _is_number(v) and v >= 0),
@@ -146,7 +146,11 @@ def validate(config, *, resumed: bool = False) -> None:
     if store.gvs and store.num_keep > views:
         raise ValueError(f"store.num_keep = {store.num_keep}: must be <= store.num_yaws x len(store.pitches_deg) "
                          f"= {views} (the candidate views per goal)")
-    parse_houses(env.houses)
+    num_houses = len(parse_houses(env.houses))
+    if env.curriculum_houses and not (env.curriculum_houses < num_houses and env.curriculum_steps > 0):
+        raise ValueError(f"env.curriculum_houses = {env.curriculum_houses}: must be below the {num_houses} houses of "
+                         f"env.houses = {env.houses!r}, with env.curriculum_steps > 0 (it is "
+                         f"{env.curriculum_steps}); 0 turns the curriculum off")
     agent = agent_config(config.agent)
     if config.encoder_init and not resumed:  # reads the file's meta only: the architecture it fits
         from psljax.encoder_pretrain import check_encoder_file
@@ -162,7 +166,8 @@ def validate(config, *, resumed: bool = False) -> None:
 # Keys added to the recipes after runs were made, each with the value that reproduces what runs
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
 ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "ppo.bc_coef": 0.0,
-              "env.failed_stop_reward": 0.0}
+              "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
+              "env.success_distance": 1.0}
 
 
 def with_added_keys(data: dict) -> tuple[dict, list[str]]:

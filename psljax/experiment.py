@@ -34,7 +34,8 @@ class Experiment(NamedTuple):
 def task_config(config) -> TaskConfig:
     e = config.env
     return TaskConfig(max_steps=int(e.max_steps), min_geodesic=float(e.min_geodesic), max_geodesic=float(e.max_geodesic),
-                      angle_reward=str(e.angle_reward), failed_stop_reward=float(e.failed_stop_reward))
+                      angle_reward=str(e.angle_reward), failed_stop_reward=float(e.failed_stop_reward),
+                      success_distance=float(e.success_distance))
 
 
 def camera_config(config) -> CameraConfig:

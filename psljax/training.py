@@ -49,7 +49,9 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
 
     t0 = time.time()
     ex = experiment.build(config, cache_dir)
-    trainer = ppo.make_train(config, ex.env, ex.clip_fn)
+    steps_per_update = int(config.ppo.num_envs) * int(config.ppo.rollout_len)
+    stage = open_houses(config, (step if resume else 0) * steps_per_update)
+    trainer = ppo.make_train(config, ex.env.with_open_houses(stage), ex.clip_fn)
     frozen = jax.device_put(experiment.frozen_params(ex, config), trainer.shardings.learner)
     key = jax.random.key(int(config.seed))
     t_setup, t0 = time.time() - t0, time.time()
@@ -96,6 +98,13 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     stop = StopRequest()
     try:
         while done < total and not stop.requested:
+            if open_houses(config, done) != stage:  # the curriculum's next stage: a new program
+                t = time.time()
+                stage = open_houses(config, done)
+                trainer = ppo.make_train(config, ex.env.with_open_houses(stage), ex.clip_fn)
+                compiled = trainer.update_chunk.lower(runner, frozen).compile()
+                print(f"curriculum: episodes from {stage or len(ex.house_seeds)} houses from {done} env steps on "
+                      f"(compile {time.time() - t:.1f}s)", flush=True)
             t = time.time()
             runner, metrics = compiled(runner, frozen)  # donates the old runner
             metrics = ppo.episode_means(jax.device_get(metrics))
@@ -128,6 +137,13 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
         print(f"interrupted: final checkpoint of update {int(runner.learner.update_step)} written")
     print(f"trained {done} steps in {time.time() - t_train:.1f}s; run dir {run_dir}")
     return runner, last
+
+
+def open_houses(config: ConfigDict, env_steps: int) -> int:
+    """The house curriculum's stage after `env_steps`: episodes come from the first
+    env.curriculum_houses houses before env.curriculum_steps, then from all (0)."""
+    first = int(config.env.curriculum_houses)
+    return first if first and env_steps < int(config.env.curriculum_steps) else 0
 
 
 def initial_runner(trainer, config: ConfigDict, key, frozen):

@@ -108,6 +108,8 @@ TRAIN_OVERRIDES = [
     ("env.hfov_deg=180", "env.hfov_deg = 180.0"),
     ("env.num_rooms=1", "env.num_rooms = 1"),
     ("env.num_goals=0", "env.num_goals = 0"),
+    ("env.success_distance=0", "env.success_distance = 0.0"),
+    ("env.curriculum_houses=1", "env.curriculum_houses = 1: must be below the 1 houses of env.houses = 'train:1'"),
     ("env.max_geodesic=0.5", "env.max_geodesic = 0.5: must be > env.min_geodesic"),
     ("store.num_keep=1000", "store.num_keep = 1000"),
     ("store.pitches_deg=(100,)", "store.pitches_deg = (100,)"),

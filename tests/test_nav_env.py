@@ -270,6 +270,19 @@ def test_bad_inputs_name_the_field(world):
     assert isinstance(gv, GoalViews)
 
 
+def test_house_curriculum_draws_from_the_open_houses_only(world):
+    """`with_open_houses(k)` (a curriculum stage) samples houses 0..k-1 only; 0 opens both."""
+    env = world["env"]
+    keys = jax.random.split(jax.random.key(3), 256)
+    houses = {k: np.asarray(jax.jit(jax.vmap(lambda key, e=env.with_open_houses(k): e.source.sample(key, TASK).house))(keys))
+              for k in (1, 0)}
+    assert set(houses[1].tolist()) == {0}
+    assert set(houses[0].tolist()) == {0, 1}
+    assert env.source.num_open == 0 and env.with_open_houses(1).houses is env.houses  # a copy; arrays shared
+    with pytest.raises(ValueError, match="num_open = 3"):
+        env.with_open_houses(3)
+
+
 def test_goal_rgb_flag_and_brax_wrapper_shapes(world):
     """Traced, not compiled: the goal_rgb observation and brax's VmapWrapper composition."""
     from brax.envs.wrappers.training import VmapWrapper

@@ -147,7 +147,9 @@ def test_training_beats_a_random_policy(tmp_path, cache_dir):
 def test_cli_overrides_and_variants():
     config, run_dir = train.resolve_config(*train.parse_args([
         "--config", "configs/psl.py:spm_gvs", "--config.ppo.num_envs=512", "--config.store.pitches_deg=(0, 30)",
-        "--config.augment.enabled=false", "--config.ppo.lr=3e-4", "--config.clip.pretrained="]))
+        "--config.augment.enabled=false", "--config.ppo.lr=3e-4", "--config.clip.pretrained=",
+        "--config.env.success_distance=0.75"]))
+    assert experiment.task_config(config).success_distance == 0.75  # training's STOP radius (reward and metric)
     assert config.ppo.num_envs == 512 and config.store.pitches_deg == (0, 30) and config.augment.enabled is False
     assert config.ppo.lr == 3e-4 and isinstance(config.ppo.lr, float)
     assert config.clip.pretrained == ""  # the model's own weights (random for RN50), as bench_train's --random-clip
@@ -178,6 +180,23 @@ def test_bad_inputs_fail_before_compiling(tmp_path, cache_dir, override, error, 
         config[section][field] = v
     with pytest.raises(error, match=match):
         training.train(config, str(tmp_path), cache_dir=cache_dir, progress=False)
+
+
+def test_house_curriculum_opens_every_house_at_its_step(tmp_path, cache_dir, capsys):
+    """env.curriculum_houses = 1 of 2 houses until 2 updates' env steps: the stage is a function of
+    the env steps (so a resumed run picks it up), and training switches program once, on time."""
+    config = get_config()
+    per_update = config.ppo.num_envs * config.ppo.rollout_len
+    config.env.houses, config.total_steps = "train:2", 4 * per_update
+    config.env.curriculum_houses, config.env.curriculum_steps = 1, 2 * per_update
+    config.ppo.updates_per_chunk = 1
+    assert [training.open_houses(config, k * per_update) for k in range(4)] == [1, 1, 0, 0]
+    _, last = training.train(config, str(tmp_path / "run"), cache_dir=cache_dir, progress=False)
+    out = capsys.readouterr().out
+    assert out.count("curriculum: ") == 1 and f"episodes from 2 houses from {2 * per_update} env steps on" in out
+    assert last["env_steps"] == 4 * per_update
+    config.env.curriculum_houses = 0
+    assert training.open_houses(config, 0) == 0
 
 
 def test_nonfinite_loss_names_the_update():
