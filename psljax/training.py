@@ -49,9 +49,11 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
 
     t0 = time.time()
     ex = experiment.build(config, cache_dir)
-    steps_per_update = int(config.ppo.num_envs) * int(config.ppo.rollout_len)
+    # the trainer of one curriculum stage (houses 0..stage-1 open; 0: all), compiled separately
+    stage_trainer = lambda stage: ppo.make_train(config, ex.env.with_open_houses(stage), ex.clip_fn)  # noqa: E731
+    steps_per_update = int(config.ppo.num_envs) * int(config.ppo.rollout_len)  # as ppo.make_train's
     stage = open_houses(config, (step if resume else 0) * steps_per_update)
-    trainer = ppo.make_train(config, ex.env.with_open_houses(stage), ex.clip_fn)
+    trainer = stage_trainer(stage)
     frozen = jax.device_put(experiment.frozen_params(ex, config), trainer.shardings.learner)
     key = jax.random.key(int(config.seed))
     t_setup, t0 = time.time() - t0, time.time()
@@ -99,9 +101,8 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     try:
         while done < total and not stop.requested:
             if open_houses(config, done) != stage:  # the curriculum's next stage: a new program
-                t = time.time()
-                stage = open_houses(config, done)
-                trainer = ppo.make_train(config, ex.env.with_open_houses(stage), ex.clip_fn)
+                t, stage = time.time(), open_houses(config, done)
+                trainer = stage_trainer(stage)
                 compiled = trainer.update_chunk.lower(runner, frozen).compile()
                 print(f"curriculum: episodes from {stage or len(ex.house_seeds)} houses from {done} env steps on "
                       f"(compile {time.time() - t:.1f}s)", flush=True)
