@@ -273,8 +273,10 @@ def claims(rows: dict[str, list[str]], table5_runs: list[str], size_banks: list[
     zson = lambda task_mode: (rows["zson"], task_mode)  # noqa: E731
     image = TABLE4_TASKS[0][0]
     lines = [compare(f"PSL beats ZSON on {label} (SR)", row("psl", task), row("zson", task)) for task, label in TABLE4_TASKS]
-    lines += [compare(f"{name} alone adds to ZSON (ZSIN-image SR)", row(r, image), row("zson", image))
-              for r, name in (("spm", "SPM"), ("gvs", "GVS"))]
+    lines += [compare(f"{name} alone adds to ZSON on {label} (SR)", row(r, task), row("zson", task))
+              for r, name in (("spm", "SPM"), ("gvs", "GVS")) for task, label in TABLE4_TASKS]
+    lines += [compare(f"GVS and PRR add to SPM on {label} (SR)", row("psl", task), row("spm", task))
+              for task, label in TABLE4_TASKS]
     lines.append(compare("PRR adds to SPM+GVS (ZSIN-image SR)", row("psl", image), row("spm_gvs", image)))
     lines.append(compare("PSL beats ZSON on ObjectNav categories outside the GVS list (SR)",
                          row("psl", "objectnav", "-unseen"), row("zson", "objectnav", "-unseen")))

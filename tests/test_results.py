@@ -133,6 +133,12 @@ def test_paper_report_reads_each_row_in_its_methods_protocol(tmp_path):
     assert "| zson | - | - | - | not run | not run | 12.7 / 6.5 | not run | not run | 10.6 / 6.5 | 25.0 (" in table
     line = paper_report.claims(rows, rows["psl"]).splitlines()[2]
     assert line.startswith("- PSL beats ZSON on ObjectNav (SR): **reproduced**: 100.0") and "difference +75.0" in line
+    spm = tmp_path / "spm-s0"  # the PSL agent without GVS and PRR: its text goals through SEI too
+    write_report(spm, [ep("psl", 0, i, float(i < 2), "bed") for i in range(4)])
+    lines = paper_report.claims(paper_report.table4_runs(str(tmp_path)), rows["psl"]).splitlines()
+    assert any(x.startswith("- SPM alone adds to ZSON on ObjectNav (SR): **inconclusive**: 50.0") for x in lines)
+    assert any(x.startswith("- GVS and PRR add to SPM on ObjectNav (SR): **inconclusive**: 100.0") for x in lines)
+    assert "- GVS and PRR add to SPM on ZSIN-image (SR): **not run**." in lines
     with pytest.raises(ValueError, match="agent kinds"):
         paper_report.method_report([str(zson), str(psl)], "objectnav")
     report = psl / "eval" / "objectnav-sei.json"  # the same ids in other scenes: another dataset
