@@ -13,7 +13,7 @@ PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 
 
 # folder, episodes, houses, margin over random (points). Measured on the 2-core CPU, seed 0:
-# imagenav-2room-aux (2026-12-15, the first card's 200 episodes): psl 17.5 %, random 3.0 %, forward 0 %;
+# imagenav-2room-aux (2026-12-22, 100 episodes in 10 houses): psl 17.0 %, random 3.0 %, forward 0 %;
 # navigator (2026-12-21): 34.4 % on the card's 500 episodes in 20 houses; navigator-zson (2026-12-22):
 # 38.0 % on the same 500; navigator-spm (2026-12-22): 45.1 % on them.
 @pytest.mark.parametrize("name,num_episodes,num_houses,margin", [("imagenav-2room-aux", 100, 10, 7.0),
