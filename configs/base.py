@@ -68,6 +68,7 @@ def base_config() -> ConfigDict:
         gvs=True,                          # entropy-minimised goal view selection (paper Eq. 1)
         pitches_deg=goal_store.PRR_PITCHES_DEG,  # PRR circles; (0.0,) without perspective relaxation
         num_yaws=goal_store.NUM_YAWS, num_keep=goal_store.NUM_KEEP, image_size=224, temperature=0.0,  # 0: the CLIP's logit scale
+        zson_views=False,                  # also keep ZSON's 4 pitch-0 views beside the GVS ones (a departure: a goal-view mix)
     ))
     # ZSON ImageNav PPO recipe (REFERENCE.md)
     c.ppo = ConfigDict(dict(

@@ -89,7 +89,7 @@ SCHEMA: dict[str, Rule] = {
     "env.min_geodesic": number(0), "env.max_geodesic": number(0, lo_open=True), "env.goal_rgb": BOOL,
     "env.goal_store": TEXT, "env.curriculum_houses": integer(0), "env.curriculum_steps": integer(0),
     "store.gvs": BOOL, "store.pitches_deg": sequence(number(-90, 90), min_len=1), "store.num_yaws": POSITIVE,
-    "store.num_keep": POSITIVE, "store.image_size": integer(8),
+    "store.num_keep": POSITIVE, "store.image_size": integer(8), "store.zson_views": BOOL,
     "store.temperature": Rule("0 (the CLIP's logit scale) or a finite number > 0", lambda v: _is_number(v) and v >= 0),
     **{f"ppo.{k}": POSITIVE for k in ("num_envs", "rollout_len", "epochs", "num_minibatches", "updates_per_chunk")},
     "ppo.gamma": number(0, 1, lo_open=True), "ppo.gae_lambda": number(0, 1), "ppo.clip_eps": number(0, lo_open=True),
@@ -147,6 +147,10 @@ def validate(config, *, resumed: bool = False) -> None:
     if store.gvs and store.num_keep > views:
         raise ValueError(f"store.num_keep = {store.num_keep}: must be <= store.num_yaws x len(store.pitches_deg) "
                          f"= {views} (the candidate views per goal)")
+    if store.zson_views and not (store.gvs and 0.0 in store.pitches_deg and store.num_yaws % 4 == 0):
+        raise ValueError(f"store.zson_views = True: needs store.gvs = True (it is {store.gvs}), 0.0 in "
+                         f"store.pitches_deg = {tuple(store.pitches_deg)} and store.num_yaws = {store.num_yaws} "
+                         f"a multiple of 4 (ZSON's 4 pitch-0 views must be candidates)")
     num_houses = len(parse_houses(env.houses))
     if env.curriculum_houses and not (env.curriculum_houses < num_houses and env.curriculum_steps > 0):
         raise ValueError(f"env.curriculum_houses = {env.curriculum_houses}: must be below the {num_houses} houses of "
@@ -168,7 +172,7 @@ def validate(config, *, resumed: bool = False) -> None:
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
 ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "ppo.bc_coef": 0.0,
               "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
-              "env.success_distance": 1.0}
+              "env.success_distance": 1.0, "store.zson_views": False}
 
 
 def with_added_keys(data: dict) -> tuple[dict, list[str]]:

@@ -54,7 +54,7 @@ def store_settings(config, clip) -> gs.StoreSettings:
     temperature = float(s.temperature) or gs.clip_temperature(clip)
     return gs.StoreSettings(clip_id=clip.model_id, temperature=temperature, image_size=int(s.image_size),
                             num_yaws=int(s.num_yaws), pitches_deg=tuple(s.pitches_deg), num_keep=int(s.num_keep),
-                            gvs=bool(s.gvs), goal_seed=int(config.env.goal_seed))
+                            gvs=bool(s.gvs), goal_seed=int(config.env.goal_seed), zson_views=bool(s.zson_views))
 
 
 def goal_store(config, clip, space, cache_dir: str) -> gs.GoalViewStore:

@@ -115,7 +115,10 @@ class StoreSettings:
     hfov_deg: goal camera HFOV (ZSON: 90); camera_height (m); num_yaws, pitches_deg: the rendered
     circles (PRR: several pitches); num_keep: views kept per goal; gvs: entropy selection on, else
     ZSON's 4 views; categories, template: the entropy queries q_c; temperature: tau of Eq. 1;
-    goal_seed: the `seed` of `envs.goal_pools.build_episode_space` whose goal pools the store covers.
+    goal_seed: the `seed` of `envs.goal_pools.build_episode_space` whose goal pools the store covers;
+    zson_views: with GVS, also keep ZSON's 4 pitch-0 views after the num_keep selected ones (a goal-view
+    mix, a departure: habitat's val goals are such views); needs pitch 0 among the circles and
+    num_yaws a multiple of 4, so that the 4 views are candidates.
     """
 
     clip_id: str
@@ -130,6 +133,7 @@ class StoreSettings:
     categories: tuple[str, ...] = GOAL_CATEGORIES
     template: str = CATEGORY_TEMPLATE
     goal_seed: int = 0
+    zson_views: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "pitches_deg", tuple(float(p) for p in self.pitches_deg))
@@ -142,6 +146,14 @@ class StoreSettings:
         if self.gvs and not 0 < self.num_keep <= self.num_yaws * len(self.pitches_deg):
             raise ValueError(f"store settings: num_keep {self.num_keep} must be in [1, "
                              f"{self.num_yaws * len(self.pitches_deg)}] rendered views")
+        if self.zson_views and not (self.gvs and 0.0 in self.pitches_deg and self.num_yaws % 4 == 0):
+            raise ValueError(f"store settings: zson_views needs gvs on (it is {self.gvs}), pitch 0 among "
+                             f"pitches_deg {self.pitches_deg} and num_yaws {self.num_yaws} a multiple of 4")
+
+    def zson_view_indices(self) -> np.ndarray:
+        """Indices (4,) of ZSON's 4 pitch-0 views among `candidate_views()` of a GVS store."""
+        step = 360.0 / self.num_yaws
+        return np.array([self.pitches_deg.index(0.0) * self.num_yaws + round(o / step) for o in ZSON_YAW_OFFSETS_DEG])
 
     def candidate_views(self) -> tuple[np.ndarray, np.ndarray]:
         """(yaw offsets, pitches) (V_all,) radians of the views rendered at each goal."""
@@ -151,10 +163,15 @@ class StoreSettings:
 
     @property
     def views_kept(self) -> int:
-        return self.num_keep if self.gvs else len(ZSON_YAW_OFFSETS_DEG)
+        zson = len(ZSON_YAW_OFFSETS_DEG)
+        return self.num_keep + zson * self.zson_views if self.gvs else zson
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        """The settings as JSON; zson_views only when on, so stores made before it keep their names."""
+        fields = dataclasses.asdict(self)
+        if not self.zson_views:
+            del fields["zson_views"]
+        return json.dumps(fields, sort_keys=True)
 
     def mismatch(self, other: "StoreSettings") -> list[str]:
         """Names and values of the fields that differ from `other`."""
@@ -302,13 +319,19 @@ def keep_goal_views(view_emb, yaw, pitch, text_emb, settings: StoreSettings) -> 
     """Selection at G goals from their candidate views.
 
     view_emb (G, V_all, D), yaw/pitch (G, V_all) radians, text_emb (C, D). With GVS the
-    `num_keep` lowest-entropy views (Eq. 1), lowest first; without, every candidate (ZSON's 4).
+    `num_keep` lowest-entropy views (Eq. 1), lowest first, then with zson_views ZSON's 4 pitch-0
+    views; without GVS, every candidate (ZSON's 4).
     Returns embeddings (G, V, D) float16 L2-normalised, yaw, pitch, entropy (G, V) float32.
     """
     view_emb = l2_normalize(view_emb)
     entropy = view_entropy(view_emb, jnp.asarray(text_emb), settings.temperature)
-    idx = (select_views(entropy, settings.num_keep) if settings.gvs
-           else jnp.broadcast_to(jnp.arange(entropy.shape[-1]), entropy.shape))
+    every = lambda ix: jnp.broadcast_to(jnp.asarray(ix), entropy.shape[:-1] + (len(ix),))  # noqa: E731
+    if not settings.gvs:
+        idx = every(jnp.arange(entropy.shape[-1]))
+    else:
+        idx = select_views(entropy, settings.num_keep)
+        if settings.zson_views:
+            idx = jnp.concatenate([idx, every(settings.zson_view_indices())], axis=-1)
     take = lambda a: np.asarray(jnp.take_along_axis(jnp.asarray(a), idx, axis=1))  # noqa: E731
     return dict(embeddings=np.asarray(jnp.take_along_axis(view_emb, idx[..., None], axis=1), np.float16),
                 yaw=take(yaw).astype(np.float32), pitch=take(pitch).astype(np.float32),
@@ -504,6 +527,7 @@ def _main(argv=None) -> None:
                    help="pitch circles (deg); '0' without perspective relaxation")
     b.add_argument("--num-keep", type=int, default=NUM_KEEP)
     b.add_argument("--no-gvs", action="store_true", help="keep ZSON's 4 views instead of the lowest-entropy ones")
+    b.add_argument("--zson-views", action="store_true", help="keep ZSON's 4 pitch-0 views beside the lowest-entropy ones")
     b.add_argument("--template", default=CATEGORY_TEMPLATE)
     b.add_argument("--temperature", type=float, default=0.0, help="tau of Eq. 1; 0: the CLIP's logit scale")
     b.add_argument("--batch-size", type=int, default=64)
@@ -521,7 +545,8 @@ def _main(argv=None) -> None:
     settings = StoreSettings(
         clip_id=clip.model_id, temperature=args.temperature or clip_temperature(clip), image_size=args.image_size,
         num_yaws=args.num_yaws, pitches_deg=tuple(float(x) for x in args.pitches.split(",")),
-        num_keep=args.num_keep, gvs=not args.no_gvs, template=args.template, goal_seed=args.goal_seed)
+        num_keep=args.num_keep, gvs=not args.no_gvs, template=args.template, goal_seed=args.goal_seed,
+        zson_views=args.zson_views)
     seeds = house_seeds(split, int(numbers[-1]), int(numbers[0]) if len(numbers) == 2 else 0)
     rooms = {"num_rooms": args.num_rooms} if args.num_rooms > 0 else {}
     built = build_store(seeds, clip, settings, args.out, num_goals=args.num_goals, batch_size=args.batch_size,

@@ -116,6 +116,8 @@ TRAIN_OVERRIDES = [
     ("store.pitches_deg=()", "store.pitches_deg = ()"),
     ("store.image_size=4", "store.image_size = 4"),
     ("store.temperature=-1", "store.temperature = -1.0"),
+    ("store.zson_views=true store.gvs=false", "store.zson_views = True: needs store.gvs = True (it is False)"),
+    ("store.zson_views=true store.num_yaws=6", "store.num_yaws = 6 a multiple of 4"),
     ("agent.encoder_groups=0", "agent.encoder_groups = 0"),
     ("agent.core=rnn", "agent.core = 'rnn'"),
     ("clip.dtype=float64", "clip.dtype = 'float64'"),
@@ -130,7 +132,8 @@ TRAIN_OVERRIDES = [
 @pytest.mark.parametrize("override,match", TRAIN_OVERRIDES, ids=[o for o, _ in TRAIN_OVERRIDES])
 def test_train_refuses_bad_values_before_building(root, capsys, override, match):
     workdir = str(root / "runs")
-    run_cli(train.main, ["--config=configs/tiny.py", f"--config.{override}", f"--workdir={workdir}",
+    flags = [f"--config.{o}" for o in override.split()]  # an entry may set several keys
+    run_cli(train.main, ["--config=configs/tiny.py", *flags, f"--workdir={workdir}",
                          "--cache-dir=/nonexistent/never-built", "--no-progress"], capsys, root, match)
 
 

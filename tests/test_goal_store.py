@@ -94,6 +94,27 @@ def test_keep_goal_views_vs_numpy():
     np.testing.assert_allclose(zson["yaw"], yaw[:, :4], rtol=1e-6)
 
 
+def test_keep_goal_views_with_zson_views_vs_numpy():
+    """The goal-view mix: the num_keep lowest-entropy views, then ZSON's 4 pitch-0 views picked
+    out of the candidate grid by hand (pitch circles -30, 0, +30 deg of 8 yaws: indices 8, 10, 12, 14)."""
+    rng = np.random.default_rng(4)
+    emb, text = rng.normal(size=(3, 24, 16)), rng.normal(size=(6, 16))
+    yaw, pitch = rng.uniform(-3, 3, (3, 24)), rng.uniform(-0.5, 0.5, (3, 24))
+    s = gs.StoreSettings(clip_id="x", temperature=5.0, num_yaws=8, pitches_deg=(-30.0, 0.0, 30.0), num_keep=4,
+                         zson_views=True)
+    assert s.views_kept == 8 and s.zson_view_indices().tolist() == [8, 10, 12, 14]
+    kept = gs.keep_goal_views(emb, yaw, pitch, text, s)
+    order = np.argsort(numpy_entropy(emb, text, 5.0), axis=1, kind="stable")[:, :4]
+    order = np.concatenate([order, np.tile([8, 10, 12, 14], (3, 1))], axis=1)
+    np.testing.assert_allclose(kept["yaw"], np.take_along_axis(yaw, order, 1), rtol=1e-6)
+    np.testing.assert_allclose(kept["pitch"], np.take_along_axis(pitch, order, 1), rtol=1e-6)
+    chex.assert_shape(kept["embeddings"], (3, 8, 16))
+    assert "zson_views" in s.to_json() and "zson_views" not in gs.StoreSettings("x", 5.0).to_json()  # old names kept
+    for bad in (dict(gvs=False), dict(pitches_deg=(-30.0, 30.0)), dict(num_yaws=6)):
+        with pytest.raises(ValueError, match="zson_views"):
+            gs.StoreSettings(clip_id="x", temperature=5.0, num_keep=4, zson_views=True, **bad)
+
+
 def random_store(s=2, g=3, d=8, settings=None, seed=0):
     settings = settings or gs.StoreSettings(clip_id="tiny/random-seed0", temperature=14.3, image_size=32)
     v = settings.views_kept
@@ -218,6 +239,24 @@ def test_build_house_store_matches_direct_renders(tiny_clip):
         np.testing.assert_allclose(store.pitch[0, g], pitches[order], atol=1e-6)
         unit = emb[order] / np.linalg.norm(emb[order], axis=1, keepdims=True)
         np.testing.assert_allclose(store.embeddings[0, g], unit, atol=2e-3)
+
+
+def test_zson_views_are_the_no_gvs_stores_views(tiny_clip):
+    """A mixed store of a real house keeps the GVS store's views, then exactly the views a no-GVS
+    (ZSON) store of the same house and goals keeps: same yaws, pitch 0, same embeddings."""
+    _, clip = tiny_clip
+    text = tq.object_text_query(tq.clip_text_encoder(clip), gs.GOAL_CATEGORIES, gs.CATEGORY_TEMPLATE)
+    scene, goal_xy = tiny_house(0), np.array([[2.5, 2.0], [1.5, 3.0]], np.float32)
+    build = lambda st: gs.build_house_store(scene, goal_xy, gs.make_view_embedder(clip, st), text, st, batch_size=16)  # noqa: E731
+    mix, gvs, zson = (build(settings_for(clip, num_keep=3, num_yaws=4, **kw))
+                      for kw in (dict(zson_views=True), {}, dict(gvs=False)))
+    chex.assert_shape(mix.embeddings, (1, 2, 7, 32))
+    for name in ("yaw", "pitch", "entropy"):
+        np.testing.assert_allclose(getattr(mix, name)[..., :3], getattr(gvs, name), atol=1e-5)
+        np.testing.assert_allclose(getattr(mix, name)[..., 3:], getattr(zson, name), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(mix.embeddings[..., 3:, :], np.float32),
+                               np.asarray(zson.embeddings, np.float32), atol=2e-3)
+    assert np.all(mix.pitch[..., 3:] == 0)
 
 
 def test_build_store_resumes(tiny_clip, tmp_path):

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -148,8 +149,10 @@ def test_cli_overrides_and_variants():
     config, run_dir = train.resolve_config(*train.parse_args([
         "--config", "configs/psl.py:spm_gvs", "--config.ppo.num_envs=512", "--config.store.pitches_deg=(0, 30)",
         "--config.augment.enabled=false", "--config.ppo.lr=3e-4", "--config.clip.pretrained=",
-        "--config.env.success_distance=0.75"]))
+        "--config.env.success_distance=0.75", "--config.store.zson_views=true", "--config.store.temperature=50"]))
     assert experiment.task_config(config).success_distance == 0.75  # training's STOP radius (reward and metric)
+    settings = experiment.store_settings(config, types.SimpleNamespace(model_id="RN50/openai"))  # reads the id only
+    assert settings.zson_views and settings.views_kept == config.store.num_keep + 4  # the goal-view mix reaches the store
     assert config.ppo.num_envs == 512 and config.store.pitches_deg == (0, 30) and config.augment.enabled is False
     assert config.ppo.lr == 3e-4 and isinstance(config.ppo.lr, float)
     assert config.clip.pretrained == ""  # the model's own weights (random for RN50), as bench_train's --random-clip
