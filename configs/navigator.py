@@ -14,7 +14,10 @@ an H200 to 123 M steps (3,760 updates, 1,935 s of training in all), the run give
 but 24.9 % ObjectNav: the agent learns to stop short of objects (docs/LEARNING.md). The shipped
 folder keeps update 1600.
 
-Table 4's rows at this scale: `--config=configs/navigator.py:<row>` (`configs/ablations.py`).
+Table 4's rows at this scale: `--config=configs/navigator.py:<row>` (`configs/ablations.py`). Trained
+(seed 0, 52.4 M steps each): `zson` (38.0 % ImageNav, 11.1 % ObjectNav) and `spm` (45.1 % ImageNav,
+the best on habitat's goal views, and 26.9 % ObjectNav; one H100, 883 s), against this recipe's
+35.1 % and 32.1 % (docs/RESULTS.md).
 """
 from configs.ablations import apply_ablation
 from configs.default import get_config as default_config
