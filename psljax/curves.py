@@ -73,52 +73,30 @@ def plot(runs: dict[str, list[dict]], out: str, window: float, title: str = "") 
     return summary
 
 
-def bootstrap_interval(per_seed: list[np.ndarray], reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    """(mean, lo, hi) in percent of 0/1 or [0, 1] per-episode values, one array per training seed:
-    the mean over seeds and a 95 % interval from resampling seeds, then episodes within each."""
-    rng = np.random.default_rng(seed)
-    means = np.empty(reps)
-    for r in range(reps):
-        pick = rng.integers(len(per_seed), size=len(per_seed))
-        means[r] = np.mean([rng.choice(per_seed[i], size=len(per_seed[i])).mean() for i in pick])
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return 100 * float(np.mean([x.mean() for x in per_seed])), 100 * float(lo), 100 * float(hi)
-
-
 def eval_table(runs: dict[str, list[str]], report: str) -> str:
     """Markdown rows of SR and SPL with 95 % intervals from each run's eval/<report>.json (eval.py),
-    one row per label (its runs are seeds), plus the random and forward-only rows of the first run."""
+    one row per label (its runs are seeds), plus the random and forward-only rows of the first run.
+    The intervals are `psljax.results`' two-way bootstrap over (training x evaluation) seeds and
+    episodes, as in docs/RESULTS.md."""
     import json
 
-    reports = {}
+    from psljax import results
 
-    def load(run_dir):
-        """The run's eval report, read once."""
-        if run_dir not in reports:
-            path = os.path.join(run_dir, "eval", f"{report}.json")
-            if not os.path.isfile(path):
-                raise FileNotFoundError(f"{run_dir}: no eval/{report}.json (run eval.py on it first)")
-            reports[run_dir] = json.load(open(path))
-        return reports[run_dir]
-
-    def episodes(run_dir, method):
-        rows = [e for e in load(run_dir)["episodes"] if e["method"] == method]
-        if not rows:
-            raise ValueError(f"{run_dir}: eval/{report}.json has no episodes of method {method!r}")
-        return {m: np.array([e[m] for e in rows], float) for m in ("success", "spl")}, len(rows)
+    def methods(run_dir):
+        path = os.path.join(run_dir, "eval", f"{report}.json")
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{run_dir}: no eval/{report}.json (run eval.py on it first)")
+        return list(json.load(open(path))["methods"])
 
     lines = ["| agent | seeds | episodes | SR % (95 % CI) | SPL % (95 % CI) |", "| --- | --- | --- | --- | --- |"]
     first = next(iter(runs.values()))[0]
-    rows = [(label, dirs, next(m for m in load(dirs[0])["methods"] if m not in ("random", "forward")))
+    rows = [(label, dirs, next(m for m in methods(dirs[0]) if m not in ("random", "forward")))
             for label, dirs in runs.items()]
-    rows += [(m, [first], m) for m in ("random", "forward") if m in load(first)["methods"]]
+    rows += [(m, [first], m) for m in ("random", "forward") if m in methods(first)]
     for label, dirs, method in rows:
-        eps = [episodes(d, method) for d in dirs]
-        cells = []
-        for m in ("success", "spl"):
-            mean, lo, hi = bootstrap_interval([e[m] for e, _ in eps])
-            cells.append(f"{mean:.1f} ({lo:.1f}-{hi:.1f})")
-        lines.append(f"| {label} | {len(dirs)} | {sum(n for _, n in eps)} | {cells[0]} | {cells[1]} |")
+        data = results.read_episodes(dirs, report, method)
+        cells = ["{:.1f} ({:.1f}-{:.1f})".format(*results.bootstrap_ci(data[m])) for m in ("success", "spl")]
+        lines.append(f"| {label} | {len(dirs)} | {data['success'].size} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines)
 
 

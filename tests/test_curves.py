@@ -1,4 +1,4 @@
-"""psljax.curves: moving averages against a plain loop, bootstrap intervals, the plot and eval table."""
+"""psljax.curves: moving averages against a plain loop, the plot, and the eval table with its intervals."""
 import csv
 import json
 import os
@@ -20,8 +20,9 @@ def _run(tmp_path, name, success, seed=0, agent="psl"):
         for i, s in enumerate(success):
             w.writerow([512 * (i + 1), "" if np.isnan(s) else s, s / 2, 10])
     rng = np.random.default_rng(seed)
-    eps = [{"method": m, "success": float(v), "spl": float(v) * 0.5}
-           for m, p in ((agent, 0.3), ("random", 0.05)) for v in rng.random(100) < p]
+    eps = [{"method": m, "seed": 0, "episode_id": str(i), "success": float(v), "spl": float(v) * 0.5,
+            "soft_spl": 0.5, "distance_to_goal": 1.0, "num_steps": 10}
+           for m, p in ((agent, 0.3), ("random", 0.05)) for i, v in enumerate(rng.random(100) < p)]
     json.dump({"methods": {agent: {}, "random": {}}, "episodes": eps}, open(run / "eval" / "imagenav-image.json", "w"))
     return str(run)
 
@@ -36,15 +37,15 @@ def test_smooth_matches_a_loop():
     np.testing.assert_allclose(curves.smooth(steps, values, 10_000, grid), want)
 
 
-def test_bootstrap_interval_brackets_the_mean_and_narrows():
-    rng = np.random.default_rng(1)
-    small = [(rng.random(50) < 0.4).astype(float) for _ in range(3)]
-    large = [(rng.random(2000) < 0.4).astype(float) for _ in range(3)]
-    for per_seed in (small, large):
-        mean, lo, hi = curves.bootstrap_interval(per_seed)
-        assert mean == pytest.approx(100 * np.mean([x.mean() for x in per_seed]))
-        assert lo < mean < hi
-    assert np.subtract(*curves.bootstrap_interval(large)[:0:-1]) < np.subtract(*curves.bootstrap_interval(small)[:0:-1])
+def test_eval_table_intervals_are_the_two_way_bootstrap(tmp_path):
+    """A label's runs stack into a (seeds, episodes) matrix whose two-way bootstrap interval
+    (psljax.results, tested against a resampling loop there) is the table's."""
+    from psljax import results
+    runs = [_run(tmp_path, f"s{seed}", np.full(10, 0.1), seed=seed) for seed in (1, 2)]
+    rows = [[100 * e["success"] for e in json.load(open(os.path.join(r, "eval", "imagenav-image.json")))["episodes"]
+             if e["method"] == "psl"] for r in runs]
+    mean, lo, hi = results.bootstrap_ci(np.array(rows))
+    assert f"| two | 2 | 200 | {mean:.1f} ({lo:.1f}-{hi:.1f}) |" in curves.eval_table({"two": runs}, "imagenav-image")
 
 
 def test_cli_plots_and_tables(tmp_path, capsys):
