@@ -130,6 +130,7 @@ def validate(config, *, resumed: bool = False) -> None:
     continues from its checkpoint, so its encoder_init file (read at a run's start only) is not
     checked."""
     from psljax.networks import OBSERVATION_ENCODER_KINDS, agent_config
+    from psljax.goal_store import zson_views_on_grid  # StoreSettings' own rule, checked before anything is built
 
     values = flat_items(config)
     unknown = sorted(set(values) - set(SCHEMA))
@@ -147,7 +148,7 @@ def validate(config, *, resumed: bool = False) -> None:
     if store.gvs and store.num_keep > views:
         raise ValueError(f"store.num_keep = {store.num_keep}: must be <= store.num_yaws x len(store.pitches_deg) "
                          f"= {views} (the candidate views per goal)")
-    if store.zson_views and not (store.gvs and 0.0 in store.pitches_deg and store.num_yaws % 4 == 0):
+    if store.zson_views and not (store.gvs and zson_views_on_grid(store.num_yaws, store.pitches_deg)):
         raise ValueError(f"store.zson_views = True: needs store.gvs = True (it is {store.gvs}), 0.0 in "
                          f"store.pitches_deg = {tuple(store.pitches_deg)} and store.num_yaws = {store.num_yaws} "
                          f"a multiple of 4 (ZSON's 4 pitch-0 views must be candidates)")

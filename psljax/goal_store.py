@@ -93,6 +93,13 @@ def select_views(entropy: jax.Array, k: int) -> jax.Array:
     return jax.lax.top_k(-entropy, k)[1]
 
 
+def zson_views_on_grid(num_yaws: int, pitches_deg: Sequence[float]) -> bool:
+    """Whether ZSON's 4 pitch-0 views are candidates of a `view_grid`: pitch 0 is one of its circles
+    and each ZSON yaw offset a whole number of its 360/num_yaws deg steps (num_yaws a multiple of 4)."""
+    steps = [o * num_yaws / 360.0 for o in ZSON_YAW_OFFSETS_DEG]
+    return 0.0 in [float(p) for p in pitches_deg] and all(abs(x - round(x)) < 1e-9 for x in steps)
+
+
 def view_grid(num_yaws: int = NUM_YAWS, pitches_deg: Sequence[float] = PRR_PITCHES_DEG) -> tuple[np.ndarray, np.ndarray]:
     """Yaw offsets and pitches (V = len(pitches) * num_yaws,) in radians: for each pitch, a full
     circle of yaws 360/num_yaws deg apart starting at offset 0."""
@@ -146,7 +153,7 @@ class StoreSettings:
         if self.gvs and not 0 < self.num_keep <= self.num_yaws * len(self.pitches_deg):
             raise ValueError(f"store settings: num_keep {self.num_keep} must be in [1, "
                              f"{self.num_yaws * len(self.pitches_deg)}] rendered views")
-        if self.zson_views and not (self.gvs and 0.0 in self.pitches_deg and self.num_yaws % 4 == 0):
+        if self.zson_views and not (self.gvs and zson_views_on_grid(self.num_yaws, self.pitches_deg)):
             raise ValueError(f"store settings: zson_views needs gvs on (it is {self.gvs}), pitch 0 among "
                              f"pitches_deg {self.pitches_deg} and num_yaws {self.num_yaws} a multiple of 4")
 
