@@ -19,8 +19,8 @@ Table 4's rows at this scale: `--config=configs/navigator.py:<row>` (`configs/ab
 the best on habitat's goal views, and 26.9 % ObjectNav; one H100, 883 s), against this recipe's
 35.1 % and 32.1 % (docs/RESULTS.md). The `spm` run trained on to 114.7 M steps (3,500 updates, 1,939 s
 of training on H100s) gives 52.7 % ImageNav and 40.6 % ObjectNav, above this recipe at both of its
-trained budgets (52 M and 123 M steps) on both; InstanceNav level with it (pretrained/navigator-spm-115m). ImageNav still misses
-60 %; training success (53 %) was still rising.
+trained budgets (52 M and 123 M steps) on both, and InstanceNav level with it
+(pretrained/navigator-spm-115m). ImageNav still misses 60 %; training success (53 %) still rose.
 """
 from configs.ablations import apply_ablation
 from configs.default import get_config as default_config
