@@ -23,6 +23,11 @@ def base_config() -> ConfigDict:
     c.encoder_init = ""
     # Departure: the learnable encoder keeps its starting weights (no gradient, no weight decay).
     c.encoder_frozen = False
+    # A run folder (train.py's or psljax.export's) whose latest checkpoint's policy params a new run
+    # starts from, as habitat-lab's pretrained weights: the same architecture and CLIP, any env or
+    # PPO settings; Adam's moments, the RNG, the env steps and every environment start fresh. It
+    # supersedes encoder_init (its params hold the encoder). "": none.
+    c.init_from = ""
 
     c.agent = ConfigDict(dict(
         kind="psl",                        # psl | zson | semantic_only | layout_only

@@ -102,10 +102,10 @@ def _flat(d, prefix=""):
     return out
 
 
-def config_mismatch(saved: dict, wanted: dict) -> list[str]:
-    """'key: saved vs wanted' for each binding config value (BINDING_KEYS) that differs."""
+def config_mismatch(saved: dict, wanted: dict, keys=BINDING_KEYS) -> list[str]:
+    """'key: saved vs wanted' for each config value under `keys` (dotted) that differs."""
     diffs = []
-    for key in BINDING_KEYS:
+    for key in keys:
         a, b = _flat(_get(saved, key), key), _flat(_get(wanted, key), key)
         for k in sorted(set(a) | set(b)):
             va, vb = a.get(k), b.get(k)

@@ -71,6 +71,7 @@ SCHEMA: dict[str, Rule] = {
     "name": NAME, "seed": integer(0), "total_steps": POSITIVE, "distributed": BOOL,
     "encoder_init": TEXT,  # its file: encoder_pretrain.load_encoder
     "encoder_frozen": BOOL,
+    "init_from": TEXT,  # a run folder: check_init_from
     **{f"agent.{k}": POSITIVE for k in ("encoder_width", "encoder_groups", "encoder_size", "embed_dim", "spm_out",
                                         "action_embed", "core_hidden", "core_layers")},
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
@@ -158,9 +159,11 @@ def validate(config, *, resumed: bool = False) -> None:
                          f"env.houses = {env.houses!r}, with env.curriculum_steps > 0 (it is "
                          f"{env.curriculum_steps}); 0 turns the curriculum off")
     agent = agent_config(config.agent)
-    if config.encoder_init and not resumed:  # reads the file's meta only: the architecture it fits
+    if config.encoder_init and not (resumed or config.init_from):  # its meta only: the architecture it fits
         from psljax.encoder_pretrain import check_encoder_file
         check_encoder_file(config.encoder_init, agent)
+    if config.init_from and not resumed:
+        check_init_from(config)
     if config.encoder_frozen and agent.kind not in OBSERVATION_ENCODER_KINDS:
         raise ValueError(f"encoder_frozen = True: agent.kind = {agent.kind!r} has no learnable observation "
                          f"encoder to freeze (kinds {OBSERVATION_ENCODER_KINDS} have one)")
@@ -169,9 +172,29 @@ def validate(config, *, resumed: bool = False) -> None:
                          "reads the goal image; set --config.env.goal_rgb=true")
 
 
+INIT_BINDING_KEYS = ("agent", "clip", "env.image_size")  # what the policy's params depend on
+
+
+def check_init_from(config) -> int:
+    """The update of init_from's latest checkpoint, after reading its meta only: ValueError naming
+    init_from when the folder has no checkpoint, when its architecture or CLIP differs from the
+    config's (INIT_BINDING_KEYS)."""
+    from psljax import checkpoint
+    where = f"init_from = {config.init_from!r}"
+    try:
+        step, saved = checkpoint.read_meta(config.init_from)
+    except FileNotFoundError as err:
+        raise ValueError(f"{where}: {err}") from None
+    wanted = config.to_dict()
+    diffs = checkpoint.config_mismatch(saved, wanted, INIT_BINDING_KEYS)
+    if diffs:
+        raise ValueError(f"{where} (update {step}) holds another policy than this config's: " + "; ".join(diffs))
+    return step
+
+
 # Keys added to the recipes after runs were made, each with the value that reproduces what runs
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
-ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "ppo.bc_coef": 0.0,
+ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "init_from": "", "ppo.bc_coef": 0.0,
               "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
               "env.success_distance": 1.0, "store.zson_views": False}
 

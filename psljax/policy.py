@@ -184,7 +184,6 @@ def load_policy(run_dir: str, step="latest", clip=None) -> RunPolicy:
     architecture initialises (ValueError naming the first parameter that differs, e.g. a checkpoint
     written by another architecture), and the run's config.json must agree with it on the
     architecture-binding fields. clip: the run's CLIP bundle when already loaded. Nothing is compiled."""
-    import orbax.checkpoint as ocp
     from ml_collections import ConfigDict
 
     from psljax import checkpoint
@@ -207,17 +206,25 @@ def load_policy(run_dir: str, step="latest", clip=None) -> RunPolicy:
     agent = networks.NavAgent(acfg)
     abstract = jax.eval_shape(agent.init, jax.random.key(0), networks.dummy_obs(acfg, 1, (size, size), d, d),
                               agent.initial_carry(1))
-    _check_shapes(meta["shapes"], abstract, f"{run_dir} checkpoint {step}")
+    params = read_params(mngr, step, meta, abstract, f"{run_dir} checkpoint {step}")
+    frozen = clip.params["image"] if "z_s" in acfg.inputs else None
+    env_steps = int(step) * int(config.ppo.num_envs) * int(config.ppo.rollout_len)
+    return RunPolicy(run_dir, config, acfg, clip, _run_policy(acfg, clip), (params, frozen), int(step), env_steps)
+
+
+def read_params(mngr, step: int, meta: dict, abstract, where: str):
+    """learner.params alone of checkpoint `step` (orbax manager `mngr`, its meta `meta`), on the
+    first device, shaped like `abstract` (flax params, abstract arrays): ValueError naming the
+    first parameter whose shape differs (_check_shapes)."""
+    import orbax.checkpoint as ocp
+    _check_shapes(meta["shapes"], abstract, where)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = {"learner": {"params": jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=device),
                                                  abstract)}}
     restore_args = ocp.checkpoint_utils.construct_restore_args(target)
     restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
         target, restore_args=restore_args, partial_restore=True)))
-    params = restored["state"]["learner"]["params"]
-    frozen = clip.params["image"] if "z_s" in acfg.inputs else None
-    env_steps = int(step) * int(config.ppo.num_envs) * int(config.ppo.rollout_len)
-    return RunPolicy(run_dir, config, acfg, clip, _run_policy(acfg, clip), (params, frozen), int(step), env_steps)
+    return restored["state"]["learner"]["params"]
 
 
 _PARAMS_PATHS = (".learner.params", "['learner']['params']")  # a Runner's, or a dict state's

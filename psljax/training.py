@@ -148,10 +148,24 @@ def open_houses(config: ConfigDict, env_steps: int) -> int:
 
 
 def initial_runner(trainer, config: ConfigDict, key, frozen):
-    """A new run's training state: `trainer.init`, with the learnable encoder's weights read from
-    config.encoder_init when it names a file (Adam's moments start at 0 either way)."""
+    """A new run's training state: `trainer.init`, with the policy params of config.init_from's
+    latest checkpoint when set, else the learnable encoder's weights read from config.encoder_init
+    when it names a file (Adam's moments start at 0 either way)."""
     runner = trainer.init(key, frozen)
-    if config.encoder_init:
+    if config.init_from:
+        import jax
+
+        from psljax import checkpoint, policy
+        mngr = checkpoint.manager(config.init_from, keep=1_000_000)
+        step = mngr.latest_step()
+        where = f"init_from = {config.init_from!r} (update {step})"
+        old = runner.learner.params
+        params = policy.read_params(mngr, step, checkpoint.read_step_meta(mngr, step),
+                                    jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), old), where)
+        params = jax.tree.map(lambda p, o: jax.device_put(p, o.sharding), params, old)
+        print(f"policy params from {where}; optimiser, RNG and environments start fresh", flush=True)
+        runner = runner.replace(learner=runner.learner.replace(params=params))
+    elif config.encoder_init:
         from psljax import encoder_pretrain, networks
         encoder = encoder_pretrain.load_encoder(config.encoder_init, networks.agent_config(config.agent))
         params = encoder_pretrain.with_encoder(runner.learner.params, encoder, config.encoder_init)

@@ -77,10 +77,11 @@ def test_added_keys_fill_only_what_is_absent():
     start only."""
     from psljax import config_check
     filled, added = config_check.with_added_keys({"agent": {"kind": "psl"}, "encoder_init": "x.npz"})
-    assert filled == {"agent": {"kind": "psl", "goal_fusion": "late"}, "encoder_init": "x.npz", "encoder_frozen": False}
-    assert added == ["agent.goal_fusion", "encoder_frozen"]
-    assert config_check.with_added_keys({}) == ({"encoder_init": "", "encoder_frozen": False},
-                                               ["encoder_init", "encoder_frozen"])
+    assert filled == {"agent": {"kind": "psl", "goal_fusion": "late"}, "encoder_init": "x.npz", "encoder_frozen": False,
+                      "init_from": ""}
+    assert added == ["agent.goal_fusion", "encoder_frozen", "init_from"]
+    assert config_check.with_added_keys({}) == ({"encoder_init": "", "encoder_frozen": False, "init_from": ""},
+                                               ["encoder_init", "encoder_frozen", "init_from"])
     config = get_config()
     config.encoder_init = "/nonexistent/encoder.npz"
     with pytest.raises(ValueError, match="encoder_init"):
@@ -106,6 +107,54 @@ def test_bad_resumes_change_nothing(tmp_path, cache_dir):
     with pytest.raises(checkpoint.DamagedCheckpoint, match="checkpoint 2 .* is damaged"):
         training.train(config, str(tmp_path), resume=True, cache_dir=cache_dir, progress=False)
     assert (tmp_path / "config.json").read_text() == saved
+
+
+def test_init_from_starts_a_new_run_from_a_shipped_policy(tmp_path, cache_dir, capsys):
+    """init_from = an exported folder (params alone): the new run's params are the folder's, its
+    Adam moments, env steps and environments are fresh, and train.py trains it on with other PPO
+    settings. A missing folder or another architecture fails in validate, before anything is built."""
+    from psljax import export, policy, ppo
+    per_update = get_config().ppo.num_envs * get_config().ppo.rollout_len
+    config = get_config()
+    config.total_steps = 2 * per_update
+    first, _ = training.train(config, str(tmp_path / "first"), cache_dir=cache_dir, progress=False)
+    shipped = export.export_policy(str(tmp_path / "first"), str(tmp_path / "ship"))
+
+    config = get_config()
+    config.init_from, config.seed, config.ppo.lr = shipped, 5, 1e-4
+    config_check.validate(config)
+    ex = experiment.build(config, cache_dir)
+    trainer = ppo.make_train(config, ex.env, ex.clip_fn)
+    frozen = experiment.frozen_params(ex, config)
+    runner = training.initial_runner(trainer, config, jax.random.key(5), frozen)
+    assert "policy params from init_from" in capsys.readouterr().out
+    for a, b in zip(params_of(first), params_of(runner)):
+        np.testing.assert_array_equal(a, b)
+    fresh = trainer.init(jax.random.key(5), frozen)
+    assert not all(np.array_equal(a, b) for a, b in zip(params_of(first), params_of(fresh)))
+    for a, b in zip(jax.tree.leaves(runner.learner.opt_state), jax.tree.leaves(fresh.learner.opt_state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # Adam's moments: zero, as a new run's
+    assert int(runner.learner.update_step) == 0
+
+    cfg, run_dir = train.resolve_config(*train.parse_args(["--config=configs/tiny.py", f"--config.init_from={shipped}",
+                                                           "--config.ppo.lr=1e-4",
+                                                           f"--config.total_steps={per_update}",
+                                                           f"--workdir={tmp_path}", "--name=tuned"]))
+    training.train(cfg, run_dir, cache_dir=cache_dir, progress=False)
+    with open(os.path.join(run_dir, "metrics.csv")) as f:
+        assert int(float(next(csv.DictReader(f))["env_steps"])) == per_update  # counted from 0
+    assert json.load(open(os.path.join(run_dir, "config.json")))["init_from"] == shipped
+
+    config = get_config()
+    config.init_from = str(tmp_path / "missing")
+    with pytest.raises(ValueError, match=r"init_from = '.*missing': .*no checkpoint"):
+        training.train(config, str(tmp_path / "x"), cache_dir="/nonexistent/never-built", progress=False)
+    config.init_from, config.agent.core_hidden = shipped, 32
+    with pytest.raises(ValueError, match=r"init_from = '.*ship' \(update 2\) holds another policy than this "
+                                         r"config's: agent.core_hidden: 64 \(checkpoint\) vs 32 \(now\)"):
+        training.train(config, str(tmp_path / "x"), cache_dir="/nonexistent/never-built", progress=False)
+    assert not os.path.exists(tmp_path / "x")
+    assert policy.load_policy(shipped).step == 2
 
 
 def test_training_beats_a_random_policy(tmp_path, cache_dir):
