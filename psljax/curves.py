@@ -21,14 +21,16 @@ PANELS = (("episode/success", "training success", 100.0), ("episode/spl", "train
           ("episode/num_steps", "episode length (steps)", 1.0))
 
 
-def read_metrics(run_dir: str) -> dict:
-    """metrics.csv of a run -> {column: float array}; FileNotFoundError naming the run."""
+def read_metrics(run_dir: str, start: float = 0.0) -> dict:
+    """metrics.csv of a run -> {column: float array}, env_steps moved on by `start` (a run begun with
+    init_from counts from 0); FileNotFoundError naming the run."""
     path = os.path.join(run_dir, "metrics.csv")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{run_dir}: no metrics.csv (not a train.py run folder?)")
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    return {k: np.array([float(r[k]) if r[k] not in ("", None) else np.nan for r in rows]) for k in rows[0]}
+    m = {k: np.array([float(r[k]) if r[k] not in ("", None) else np.nan for r in rows]) for k in rows[0]}
+    return {**m, "env_steps": m["env_steps"] + start}
 
 
 def smooth(steps: np.ndarray, values: np.ndarray, window: float, grid: np.ndarray) -> np.ndarray:
@@ -107,16 +109,23 @@ def main(argv=None) -> dict:
     p.add_argument("--out", required=True, help="PNG path")
     p.add_argument("--window", type=float, default=20_000, help="moving-average window in env steps")
     p.add_argument("--title", default="")
+    p.add_argument("--start", nargs="+", type=float, metavar="STEPS",
+                   help="one per run: the env steps its curve starts at (0; a run begun with init_from starts where "
+                        "its source ended)")
     p.add_argument("--eval", default="", metavar="REPORT",
                    help="also print SR/SPL with 95 %% intervals from each run's eval/REPORT.json, e.g. imagenav-image")
     args = p.parse_args(argv)
     labels = args.labels or [os.path.basename(os.path.normpath(r)) for r in args.runs]
     if len(labels) != len(args.runs):
         p.error(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
-    folders = defaultdict(list)
-    for label, run in zip(labels, args.runs):
+    starts = args.start or [0.0] * len(args.runs)
+    if len(starts) != len(args.runs):
+        p.error(f"--start: {len(starts)} values for {len(args.runs)} runs")
+    folders, metrics = defaultdict(list), defaultdict(list)
+    for label, run, start in zip(labels, args.runs, starts):
         folders[label].append(run)
-    summary = plot({k: [read_metrics(r) for r in v] for k, v in folders.items()}, args.out, args.window, args.title)
+        metrics[label].append(read_metrics(run, start))
+    summary = plot(dict(metrics), args.out, args.window, args.title)
     print(f"{'label':28s} {'success %':>10s} {'SPL %':>8s} {'ep. length':>10s}   (last {args.window:.0f} steps)")
     for label, s in summary.items():
         print(f"{label:28s} {s['episode/success']:>10.1f} {s['episode/spl']:>8.1f} {s['episode/num_steps']:>10.1f}")

@@ -62,6 +62,22 @@ def test_cli_plots_and_tables(tmp_path, capsys):
         curves.read_metrics(str(tmp_path))
 
 
+def test_start_moves_a_fine_tuned_run_after_its_source(tmp_path, capsys):
+    """--start shifts one run's env steps (a run begun with init_from); its own last window, and
+    every other column, are unchanged; a count that does not match the runs is refused."""
+    run = _run(tmp_path, "tuned", np.linspace(0.1, 0.3, 20))
+    plain, moved = curves.read_metrics(run), curves.read_metrics(run, 153_600)
+    np.testing.assert_array_equal(moved["env_steps"], plain["env_steps"] + 153_600)
+    np.testing.assert_array_equal(moved["episode/success"], plain["episode/success"])
+    base = _run(tmp_path, "base", np.full(300, 0.2))
+    summary = curves.main([base, run, "--labels", "base", "tuned", "--start", "0", "153600",
+                           "--out", str(tmp_path / "p.png"), "--window", "2048"])
+    assert summary["tuned"]["episode/success"] == pytest.approx(100 * np.linspace(0.1, 0.3, 20)[16:].mean())
+    with pytest.raises(SystemExit):
+        curves.main([base, run, "--start", "0", "--out", str(tmp_path / "q.png")])
+    assert "--start: 1 values for 2 runs" in capsys.readouterr().err
+
+
 def test_runs_of_different_lengths_each_report_their_own_last_window(tmp_path):
     """A run that stops early is summarised over its own last window, not the longest run's."""
     long = _run(tmp_path, "long", np.full(80, 0.2))
