@@ -43,6 +43,15 @@ def smooth(steps: np.ndarray, values: np.ndarray, window: float, grid: np.ndarra
     return out
 
 
+def covered(steps: np.ndarray, window: float, grid: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    """`curve` with NaN at the grid points whose window the run does not fill: past its last row,
+    or reaching back before its first (a run that starts late, `--start`), where a mean over the
+    few rows left would draw a spike."""
+    spacing = np.median(np.diff(steps)) if steps.size > 1 else 0.0
+    inside = (grid <= steps[-1]) & (grid - window >= steps[0] - spacing - 1e-6)
+    return np.where(inside, curve, np.nan)
+
+
 def plot(runs: dict[str, list[dict]], out: str, window: float, title: str = "") -> dict:
     """One PNG with a panel per PANELS entry; returns {label: {column: mean over seeds of each run's
     last window}} (runs of different lengths each end at their own last step)."""
@@ -57,10 +66,14 @@ def plot(runs: dict[str, list[dict]], out: str, window: float, title: str = "") 
     for label, ms in runs.items():
         summary[label] = {}
         for ax, (col, name, scale) in zip(axes, PANELS):
-            curves = np.stack([smooth(m["env_steps"], m[col], window, grid) for m in ms]) * scale
-            line, = ax.plot(grid, np.nanmean(curves, 0), label=f"{label} ({len(ms)} seed{'s' * (len(ms) > 1)})")
+            curves = np.stack([covered(m["env_steps"], window, grid, smooth(m["env_steps"], m[col], window, grid))
+                               for m in ms]) * scale
+            drawn = np.isfinite(curves).any(0)          # grid points that some seed's window fills
+            mean, low, high = (np.full(grid.shape, np.nan) for _ in range(3))
+            mean[drawn], low[drawn], high[drawn] = (f(curves[:, drawn], 0) for f in (np.nanmean, np.nanmin, np.nanmax))
+            line, = ax.plot(grid, mean, label=f"{label} ({len(ms)} seed{'s' * (len(ms) > 1)})")
             if len(ms) > 1:
-                ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=line.get_color(), alpha=0.2)
+                ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2)
             ax.set_title(name)
             ax.set_xlabel("env steps")
             own_end = [smooth(m["env_steps"], m[col], window, m["env_steps"][-1:])[0] for m in ms]

@@ -73,6 +73,10 @@ def test_start_moves_a_fine_tuned_run_after_its_source(tmp_path, capsys):
     summary = curves.main([base, run, "--labels", "base", "tuned", "--start", "0", "153600",
                            "--out", str(tmp_path / "p.png"), "--window", "2048"])
     assert summary["tuned"]["episode/success"] == pytest.approx(100 * np.linspace(0.1, 0.3, 20)[16:].mean())
+    steps = moved["env_steps"]                       # 512 * (1..20) + 153,600
+    grid = np.array([150_000.0, 153_600 + 2048, 153_600 + 4096, steps[-1], steps[-1] + 512])
+    drawn = curves.covered(steps, 2048, grid, np.ones(5))
+    np.testing.assert_array_equal(np.isfinite(drawn), [False, True, True, True, False])
     with pytest.raises(SystemExit):
         curves.main([base, run, "--start", "0", "--out", str(tmp_path / "q.png")])
     assert "--start: 1 values for 2 runs" in capsys.readouterr().err
