@@ -175,10 +175,10 @@ def validate(config, *, resumed: bool = False) -> None:
 INIT_BINDING_KEYS = ("agent", "clip", "env.image_size")  # what the policy's params depend on
 
 
-def check_init_from(config) -> int:
-    """The update of init_from's latest checkpoint, after reading its meta only: ValueError naming
-    init_from when the folder has no checkpoint, when its architecture or CLIP differs from the
-    config's (INIT_BINDING_KEYS)."""
+def check_init_from(config) -> None:
+    """Reads init_from's latest checkpoint meta only: ValueError naming init_from when the folder
+    has no checkpoint, or when its architecture or CLIP differs from the config's
+    (INIT_BINDING_KEYS)."""
     from psljax import checkpoint
     where = f"init_from = {config.init_from!r}"
     try:
@@ -189,7 +189,6 @@ def check_init_from(config) -> int:
     diffs = checkpoint.config_mismatch(saved, wanted, INIT_BINDING_KEYS)
     if diffs:
         raise ValueError(f"{where} (update {step}) holds another policy than this config's: " + "; ".join(diffs))
-    return step
 
 
 # Keys added to the recipes after runs were made, each with the value that reproduces what runs
