@@ -17,7 +17,7 @@ import orbax.checkpoint as ocp
 from psljax import config_check
 
 # Config sections whose change makes a checkpoint unusable (architecture, batch layout, world).
-BINDING_KEYS = ("agent", "clip", "env", "store", "ppo.num_envs", "ppo.rollout_len")
+BINDING_KEYS = ("agent", "clip", "env", "store", "ppo.num_envs", "ppo.rollout_len", "ppo.lr_decay")  # lr_decay: the Adam state's shape
 
 
 def _is_key(x) -> bool:

@@ -20,6 +20,7 @@ from envs.rewards import ANGLE_REWARDS, REWARD_TYPES
 from envs.scene import house_seeds
 
 TRUNCATIONS = ("bootstrap", "terminal")  # ppo.truncation: a time-limit step bootstraps from V(s_t), or ends
+LR_DECAYS = ("constant", "linear")  # ppo.lr_decay: ppo.learning_rate
 
 
 class Rule(NamedTuple):
@@ -95,7 +96,7 @@ SCHEMA: dict[str, Rule] = {
     **{f"ppo.{k}": POSITIVE for k in ("num_envs", "rollout_len", "epochs", "num_minibatches", "updates_per_chunk")},
     "ppo.gamma": number(0, 1, lo_open=True), "ppo.gae_lambda": number(0, 1), "ppo.clip_eps": number(0, lo_open=True),
     "ppo.clip_value_loss": BOOL, "ppo.entropy_coef": number(0), "ppo.value_coef": number(0),
-    "ppo.lr": number(0, lo_open=True), "ppo.adam_eps": number(0, lo_open=True), "ppo.weight_decay": number(0),
+    "ppo.lr": number(0, lo_open=True), "ppo.lr_decay": one_of(*LR_DECAYS), "ppo.adam_eps": number(0, lo_open=True), "ppo.weight_decay": number(0),
     "ppo.max_grad_norm": number(0, lo_open=True), "ppo.normalize_advantages": BOOL, "ppo.aux_coef": number(0),
     "ppo.bc_coef": number(0),
     "ppo.truncation": one_of(*TRUNCATIONS),
@@ -194,7 +195,7 @@ def check_init_from(config) -> None:
 # Keys added to the recipes after runs were made, each with the value that reproduces what runs
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
 ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "init_from": "", "ppo.bc_coef": 0.0,
-              "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
+              "ppo.lr_decay": "constant", "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
               "env.success_distance": 1.0, "store.zson_views": False}
 
 

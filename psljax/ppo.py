@@ -44,7 +44,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from psljax import categorical, networks
 from psljax import policy as policy_lib
-from psljax.config_check import TRUNCATIONS
+from psljax.config_check import LR_DECAYS, TRUNCATIONS
 
 
 # ----------------------------------------------------------------------------- pure PPO pieces
@@ -130,14 +130,27 @@ def freeze(params, encoder_frozen: bool):
     return {"params": dict(params["params"], encoder=jax.lax.stop_gradient(params["params"]["encoder"]))}
 
 
-def make_optimizer(ppo, encoder_frozen: bool = False) -> optax.GradientTransformation:
+def learning_rate(ppo, num_updates: int):
+    """ppo.lr_decay's learning rate against the Adam step count c (epochs * num_minibatches steps an
+    update): 'constant' lr (ZSON); 'linear' lr * (1 - u / num_updates), u = floor(c / steps an
+    update), the update in flight (habitat-baselines' use_linear_lr_decay, PureJaxRL's anneal_lr)."""
+    if ppo.lr_decay == "constant":
+        return ppo.lr
+    if ppo.lr_decay != "linear":
+        raise ValueError(f"ppo.lr_decay = {ppo.lr_decay!r}: expected one of {LR_DECAYS}")
+    per_update = ppo.epochs * ppo.num_minibatches
+    return lambda count: ppo.lr * jnp.maximum(0.0, 1.0 - (count // per_update) / num_updates)
+
+
+def make_optimizer(ppo, encoder_frozen: bool = False, num_updates: int = 1) -> optax.GradientTransformation:
     """Global-norm clip, L2 weight decay added to the gradient (not to a frozen encoder), Adam
-    (torch.optim.Adam semantics)."""
+    (torch.optim.Adam semantics), the step scaled by `learning_rate` (its count is in the optimiser
+    state, so a resumed run goes on where it stopped)."""
     return optax.chain(
         optax.clip_by_global_norm(ppo.max_grad_norm),
         optax.add_decayed_weights(ppo.weight_decay, mask=trainable if encoder_frozen else None),
         optax.scale_by_adam(eps=ppo.adam_eps),
-        optax.scale(-ppo.lr),
+        optax.scale_by_learning_rate(learning_rate(ppo, num_updates)),
     )
 
 
@@ -266,9 +279,9 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     # A frozen encoder runs once per frame, in the rollout: the update reads its stored output.
     policy = policy_lib.make_policy(acfg, clip_fn, augment=aug if aug.enabled else None, store_z_o=encoder_frozen)
     agent = policy.agent
-    tx = make_optimizer(p, encoder_frozen)
     steps_per_update = n * p.rollout_len
     num_updates = max(1, int(config.total_steps) // steps_per_update)
+    tx = make_optimizer(p, encoder_frozen, num_updates)
 
     # One env state's shapes, traced without compiling, to check the observation contract.
     state_shape = jax.eval_shape(env.reset, jax.random.key(0))

@@ -94,6 +94,43 @@ def test_optimizer_matches_torch_adam_with_weight_decay_and_clipping():
     np.testing.assert_allclose(params["w"], tw.detach().numpy(), rtol=1e-5, atol=1e-7)
 
 
+def test_linear_lr_decay_matches_torch_adam_with_habitat_lambda_lr():
+    """ppo.lr_decay = 'linear': habitat-baselines' LambdaLR(1 - update / num_updates), stepped once
+    an update of epochs x num_minibatches Adam steps, in torch as the reference."""
+    p = base_config().ppo
+    p.update(lr_decay="linear", epochs=2, num_minibatches=2, lr=0.1)
+    num_updates, per_update = 3, 4
+    rng = np.random.default_rng(3)
+    w0 = rng.normal(size=(4,)).astype(np.float32)
+    grads = [rng.normal(size=(4,)).astype(np.float32) for _ in range(num_updates * per_update + per_update)]
+    tx = ppo.make_optimizer(p, num_updates=num_updates)
+    params = {"w": jnp.asarray(w0)}
+    state = tx.init(params)
+    tw = torch.nn.Parameter(torch.tensor(w0))
+    opt = torch.optim.Adam([tw], lr=p.lr, eps=p.adam_eps, weight_decay=p.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda u: max(0.0, 1.0 - u / num_updates))
+    for i, g in enumerate(grads):
+        updates, state = tx.update({"w": jnp.asarray(g)}, state, params)
+        params = jax.tree.map(lambda a, b: a + b, params, updates)
+        tw.grad = torch.tensor(g)
+        torch.nn.utils.clip_grad_norm_([tw], p.max_grad_norm)
+        opt.step()
+        if (i + 1) % per_update == 0:
+            sched.step()
+        np.testing.assert_allclose(params["w"], tw.detach().numpy(), rtol=1e-5, atol=1e-5)
+    last = params["w"]  # past num_updates the rate is 0: nothing moves
+    updates, state = tx.update({"w": jnp.asarray(grads[0])}, state, params)
+    np.testing.assert_array_equal(np.asarray(updates["w"]), 0.0)
+    assert not np.allclose(last, w0)
+
+
+def test_unknown_lr_decay_is_named():
+    p = base_config().ppo
+    p.lr_decay = "cosine"
+    with pytest.raises(ValueError, match="ppo.lr_decay"):
+        ppo.make_optimizer(p)
+
+
 @pytest.mark.parametrize("num_shards", [1, 2, 4])
 def test_minibatches_are_whole_env_sequences_balanced_over_shards(num_shards):
     n, m = 16, 2
