@@ -81,7 +81,7 @@ def base_config() -> ConfigDict:
         gamma=0.99, gae_lambda=0.95, clip_eps=0.2, clip_value_loss=True,
         entropy_coef=0.01, value_coef=0.5,
         lr=2.25e-4,
-        lr_decay="constant",               # constant (ZSON) | linear to 0 at total_steps (habitat's use_linear_lr_decay)
+        lr_decay="constant",               # constant (REFERENCE.md) | linear to 0 at total_steps (habitat-baselines' use_linear_lr_decay)
         adam_eps=1e-5, weight_decay=1e-6, max_grad_norm=0.2,
         normalize_advantages=False,
         aux_coef=1.0,                      # weight of the pointgoal loss (agent.pointgoal = 'aux')

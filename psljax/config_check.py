@@ -20,7 +20,7 @@ from envs.rewards import ANGLE_REWARDS, REWARD_TYPES
 from envs.scene import house_seeds
 
 TRUNCATIONS = ("bootstrap", "terminal")  # ppo.truncation: a time-limit step bootstraps from V(s_t), or ends
-LR_DECAYS = ("constant", "linear")  # ppo.lr_decay: ppo.learning_rate
+LR_DECAYS = ("constant", "linear")  # ppo.lr_decay: the schedules of ppo.learning_rate
 
 
 class Rule(NamedTuple):

@@ -132,7 +132,7 @@ def freeze(params, encoder_frozen: bool):
 
 def learning_rate(ppo, num_updates: int):
     """ppo.lr_decay's learning rate against the Adam step count c (epochs * num_minibatches steps an
-    update): 'constant' lr (ZSON); 'linear' lr * (1 - u / num_updates), u = floor(c / steps an
+    update): 'constant' lr (REFERENCE.md's PPO); 'linear' lr * (1 - u / num_updates), u = floor(c / steps an
     update), the update in flight (habitat-baselines' use_linear_lr_decay, PureJaxRL's anneal_lr).
     num_updates comes from this run's config.total_steps: a resume with another value moves the end."""
     if ppo.lr_decay == "constant":
