@@ -132,9 +132,10 @@ def freeze(params, encoder_frozen: bool):
 
 def learning_rate(ppo, num_updates: int):
     """ppo.lr_decay's learning rate against the Adam step count c (epochs * num_minibatches steps an
-    update): 'constant' lr (REFERENCE.md's PPO); 'linear' lr * (1 - u / num_updates), u = floor(c / steps an
-    update), the update in flight (habitat-baselines' use_linear_lr_decay, PureJaxRL's anneal_lr).
-    num_updates comes from this run's config.total_steps: a resume with another value moves the end."""
+    update): 'constant' lr (REFERENCE.md's PPO); 'linear' lr * (1 - u / num_updates), with
+    u = floor(c / steps an update) the update in flight (habitat-baselines' use_linear_lr_decay,
+    PureJaxRL's anneal_lr). num_updates comes from this run's config.total_steps: a resume with
+    another value moves the end."""
     if ppo.lr_decay == "constant":
         return ppo.lr
     if ppo.lr_decay != "linear":
@@ -143,10 +144,11 @@ def learning_rate(ppo, num_updates: int):
     return lambda count: ppo.lr * jnp.maximum(0.0, 1.0 - (count // per_update) / num_updates)
 
 
-def make_optimizer(ppo, encoder_frozen: bool = False, num_updates: int = 1) -> optax.GradientTransformation:
+def make_optimizer(ppo, num_updates: int, encoder_frozen: bool = False) -> optax.GradientTransformation:
     """Global-norm clip, L2 weight decay added to the gradient (not to a frozen encoder), Adam
     (torch.optim.Adam semantics), the step scaled by `learning_rate` (its count is in the optimiser
-    state, so a resumed run goes on where it stopped)."""
+    state, so a resumed run goes on where it stopped). num_updates: the run's updates, the
+    schedule's length."""
     return optax.chain(
         optax.clip_by_global_norm(ppo.max_grad_norm),
         optax.add_decayed_weights(ppo.weight_decay, mask=trainable if encoder_frozen else None),
@@ -282,7 +284,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     agent = policy.agent
     steps_per_update = n * p.rollout_len
     num_updates = max(1, int(config.total_steps) // steps_per_update)
-    tx = make_optimizer(p, encoder_frozen, num_updates)
+    tx = make_optimizer(p, num_updates, encoder_frozen)
 
     # One env state's shapes, traced without compiling, to check the observation contract.
     state_shape = jax.eval_shape(env.reset, jax.random.key(0))

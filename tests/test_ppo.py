@@ -80,7 +80,7 @@ def test_optimizer_matches_torch_adam_with_weight_decay_and_clipping():
     rng = np.random.default_rng(2)
     w0 = rng.normal(size=(5, 3)).astype(np.float32)
     grads = [rng.normal(scale=s, size=(5, 3)).astype(np.float32) for s in (1.0, 0.01, 3.0)]
-    tx = ppo.make_optimizer(p)
+    tx = ppo.make_optimizer(p, num_updates=len(grads))
     params = {"w": jnp.asarray(w0)}
     state = tx.init(params)
     tw = torch.nn.Parameter(torch.tensor(w0))
@@ -128,7 +128,7 @@ def test_unknown_lr_decay_is_named():
     p = base_config().ppo
     p.lr_decay = "cosine"
     with pytest.raises(ValueError, match="ppo.lr_decay"):
-        ppo.make_optimizer(p)
+        ppo.make_optimizer(p, num_updates=1)
 
 
 @pytest.mark.parametrize("num_shards", [1, 2, 4])
