@@ -65,9 +65,10 @@ def base_config() -> ConfigDict:
         min_geodesic=TaskConfig.min_geodesic, max_geodesic=TaskConfig.max_geodesic,
         goal_rgb=False,                    # render the goal image: agents that read it (layout_only, early fusion) need it
         goal_store="",                     # .npz from `python -m psljax.goal_store build`; "" builds one
-        # House curriculum (a departure; off in ZSON and PSL): episodes come from the first
-        # curriculum_houses houses of env.houses until curriculum_steps env steps, then from all.
-        curriculum_houses=0, curriculum_steps=0,
+        # Curriculum (a departure; off in ZSON and PSL): episodes come from the first
+        # curriculum_houses houses of env.houses (0: all) and the first curriculum_goals pool goals
+        # of each (0: all) until curriculum_steps env steps, then from all.
+        curriculum_houses=0, curriculum_goals=0, curriculum_steps=0,
     ))
     c.store = ConfigDict(dict(
         gvs=True,                          # entropy-minimised goal view selection (paper Eq. 1)

@@ -201,11 +201,13 @@ def distance_to_goal(space: EpisodeSpace, house_idx, goal_idx, xy):
 
 
 def sample_imagenav_episode(key, space: EpisodeSpace, house_idx, min_geodesic: float = TaskConfig.min_geodesic,
-                            max_geodesic: float = TaskConfig.max_geodesic, num_tries: int = 64) -> ImageNavEpisode:
+                            max_geodesic: float = TaskConfig.max_geodesic, num_tries: int = 64,
+                            num_open_goals: int = 0) -> ImageNavEpisode:
     """Draw an ImageNav episode in house `house_idx` (jittable, vmappable over key and house_idx).
 
     `num_tries` candidate (start cell, goal) pairs are drawn uniformly at once: start among the
-    house's navigable cells, goal among its pool; the first whose geodesic lies in
+    house's navigable cells, goal among its pool (its first `num_open_goals` only, when not 0: a
+    curriculum stage); the first whose geodesic lies in
     [min_geodesic, max_geodesic] is kept. If none does (probability below
     (1 - MIN_VALID_FRACTION) ** num_tries, ~6e-7 for 64 tries, as `stack_pools` checks), the
     candidate nearest to the range is kept; it is still reachable. The start is a cell centre
@@ -214,7 +216,7 @@ def sample_imagenav_episode(key, space: EpisodeSpace, house_idx, min_geodesic: f
     k_start, k_goal, k_yaw = jax.random.split(key, 3)
     idx = jax.random.randint(k_start, (num_tries,), 0, space.num_nav[house_idx])
     cells = space.nav_cells[house_idx, idx]
-    goals = jax.random.randint(k_goal, (num_tries,), 0, space.num_goals)
+    goals = jax.random.randint(k_goal, (num_tries,), 0, num_open_goals or space.num_goals)
     d = space.goal_field[house_idx, goals, cells[:, 0], cells[:, 1]].astype(jnp.float32)
     miss = jnp.maximum(min_geodesic - d, 0.0) + jnp.maximum(d - max_geodesic, 0.0)
     pick = jnp.argmin(miss)  # argmin returns the first of the zeros

@@ -135,12 +135,14 @@ class ImageNavSampler:
 
     space: the houses' EpisodeSpace (goal pool, distance fields, start cells); goal_views: the
     goal-view table of its pool goals; num_open: episodes are drawn from houses 0..num_open-1
-    only (a curriculum stage; static, so a new stage is a new program), 0 for all S houses.
+    only (a curriculum stage; static, so a new stage is a new program), 0 for all S houses;
+    open_goals: likewise from each house's pool goals 0..open_goals-1 only, 0 for all G.
     """
 
     space: EpisodeSpace
     goal_views: GoalViews
     num_open: int = flax.struct.field(pytree_node=False, default=0)
+    open_goals: int = flax.struct.field(pytree_node=False, default=0)
 
     def check(self, num_houses: int) -> None:
         if self.space.num_houses != num_houses:
@@ -148,6 +150,9 @@ class ImageNavSampler:
         if not 0 <= self.num_open <= num_houses:
             raise ValueError(f"ImageNavSampler.num_open = {self.num_open}: must be in [0, {num_houses}] "
                              f"(0 opens every house)")
+        if not 0 <= self.open_goals <= self.space.num_goals:
+            raise ValueError(f"ImageNavSampler.open_goals = {self.open_goals}: must be in [0, {self.space.num_goals}] "
+                             f"(0 opens every pool goal)")
         check_goal_views(self.goal_views, num_houses, self.space.num_goals)
 
     @property
@@ -158,8 +163,8 @@ class ImageNavSampler:
         """An open house, a start pose in the task's geodesic range and one valid view of a pool goal."""
         k_house, k_episode, k_view = jax.random.split(key, 3)
         house = jax.random.randint(k_house, (), 0, self.num_open or self.space.num_houses)
-        xy, yaw, goal, _ = goal_pools.sample_imagenav_episode(k_episode, self.space, house,
-                                                            task.min_geodesic, task.max_geodesic)
+        xy, yaw, goal, _ = goal_pools.sample_imagenav_episode(k_episode, self.space, house, task.min_geodesic,
+                                                            task.max_geodesic, num_open_goals=self.open_goals)
         gv = self.goal_views
         view = jax.random.categorical(k_view, jnp.where(gv.valid[house, goal], 0.0, -jnp.inf))
         return EpisodeStart(house=house, goal=goal, view=view, xy=xy, yaw=yaw, goal_xy=self.space.goal_xy[house, goal],
@@ -384,10 +389,11 @@ class NavEnv(brax.envs.base.Env):
         env.render_options = dict(options)
         return env
 
-    def with_open_houses(self, num_open: int) -> "NavEnv":
+    def with_open_houses(self, num_open: int, open_goals: int = 0) -> "NavEnv":
         """A copy whose training sampler draws episodes from houses 0..num_open-1 only (0: every
-        house): a stage of a house curriculum. Raises ValueError outside [0, S]."""
-        source = self.source.replace(num_open=int(num_open))
+        house), and from each house's pool goals 0..open_goals-1 only (0: every goal): a stage of
+        a curriculum. Raises ValueError outside [0, S] or [0, G]."""
+        source = self.source.replace(num_open=int(num_open), open_goals=int(open_goals))
         source.check(self.houses.num_houses)
         return self.replace(source=source)
 

@@ -89,7 +89,8 @@ SCHEMA: dict[str, Rule] = {
     "env.success_distance": number(0, lo_open=True),
     "env.max_steps": POSITIVE, "env.image_size": POSITIVE, "env.hfov_deg": number(0, 180, lo_open=True, hi_open=True),
     "env.min_geodesic": number(0), "env.max_geodesic": number(0, lo_open=True), "env.goal_rgb": BOOL,
-    "env.goal_store": TEXT, "env.curriculum_houses": integer(0), "env.curriculum_steps": integer(0),
+    "env.goal_store": TEXT, "env.curriculum_houses": integer(0), "env.curriculum_goals": integer(0),
+    "env.curriculum_steps": integer(0),
     "store.gvs": BOOL, "store.pitches_deg": sequence(number(-90, 90), min_len=1), "store.num_yaws": POSITIVE,
     "store.num_keep": POSITIVE, "store.image_size": integer(8), "store.zson_views": BOOL,
     "store.temperature": Rule("0 (the CLIP's logit scale) or a finite number > 0", lambda v: _is_number(v) and v >= 0),
@@ -159,6 +160,10 @@ def validate(config, *, resumed: bool = False) -> None:
         raise ValueError(f"env.curriculum_houses = {env.curriculum_houses}: must be below the {num_houses} houses of "
                          f"env.houses = {env.houses!r}, with env.curriculum_steps > 0 (it is "
                          f"{env.curriculum_steps}); 0 turns the curriculum off")
+    if env.curriculum_goals and not (env.curriculum_goals < env.num_goals and env.curriculum_steps > 0):
+        raise ValueError(f"env.curriculum_goals = {env.curriculum_goals}: must be below env.num_goals = "
+                         f"{env.num_goals}, with env.curriculum_steps > 0 (it is {env.curriculum_steps}); "
+                         f"0 opens every goal")
     agent = agent_config(config.agent)
     if config.encoder_init and not (resumed or config.init_from):  # its meta only: the architecture it fits
         from psljax.encoder_pretrain import check_encoder_file
@@ -196,6 +201,7 @@ def check_init_from(config) -> None:
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
 ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "init_from": "", "ppo.bc_coef": 0.0,
               "ppo.lr_decay": "constant", "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
+              "env.curriculum_goals": 0,
               "env.success_distance": 1.0, "store.zson_views": False}
 
 

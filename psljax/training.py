@@ -49,10 +49,10 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
 
     t0 = time.time()
     ex = experiment.build(config, cache_dir)
-    # the trainer of one curriculum stage (houses 0..stage-1 open; 0: all), compiled separately
-    stage_trainer = lambda stage: ppo.make_train(config, ex.env.with_open_houses(stage), ex.clip_fn)  # noqa: E731
+    # the trainer of one curriculum stage ((open houses, open goals a house); 0: all), compiled separately
+    stage_trainer = lambda stage: ppo.make_train(config, ex.env.with_open_houses(*stage), ex.clip_fn)  # noqa: E731
     steps_per_update = int(config.ppo.num_envs) * int(config.ppo.rollout_len)  # as ppo.make_train's
-    stage = open_houses(config, (step if resume else 0) * steps_per_update)
+    stage = curriculum_stage(config, (step if resume else 0) * steps_per_update)
     trainer = stage_trainer(stage)
     frozen = jax.device_put(experiment.frozen_params(ex, config), trainer.shardings.learner)
     key = jax.random.key(int(config.seed))
@@ -100,11 +100,12 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     stop = StopRequest()
     try:
         while done < total and not stop.requested:
-            if open_houses(config, done) != stage:  # the curriculum's next stage: a new program
-                t, stage = time.time(), open_houses(config, done)
+            if curriculum_stage(config, done) != stage:  # the curriculum's next stage: a new program
+                t, stage = time.time(), curriculum_stage(config, done)
                 trainer = stage_trainer(stage)
                 compiled = trainer.update_chunk.lower(runner, frozen).compile()
-                print(f"curriculum: episodes from {stage or len(ex.house_seeds)} houses from {done} env steps on "
+                print(f"curriculum: episodes from {stage[0] or len(ex.house_seeds)} houses and "
+                      f"{stage[1] or int(config.env.num_goals)} goals a house from {done} env steps on "
                       f"(compile {time.time() - t:.1f}s)", flush=True)
             t = time.time()
             runner, metrics = compiled(runner, frozen)  # donates the old runner
@@ -140,11 +141,13 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     return runner, last
 
 
-def open_houses(config: ConfigDict, env_steps: int) -> int:
-    """The house curriculum's stage after `env_steps`: episodes come from the first
-    env.curriculum_houses houses before env.curriculum_steps, then from all (0)."""
-    first = int(config.env.curriculum_houses)
-    return first if first and env_steps < int(config.env.curriculum_steps) else 0
+def curriculum_stage(config: ConfigDict, env_steps: int) -> tuple[int, int]:
+    """The curriculum's stage after `env_steps`, (open houses, open goals a house): episodes come
+    from the first env.curriculum_houses houses and their first env.curriculum_goals pool goals
+    before env.curriculum_steps, then from all ((0, 0); a 0 key opens all of its kind throughout)."""
+    if env_steps >= int(config.env.curriculum_steps):
+        return 0, 0
+    return int(config.env.curriculum_houses), int(config.env.curriculum_goals)
 
 
 def initial_runner(trainer, config: ConfigDict, key, frozen):

@@ -283,6 +283,22 @@ def test_house_curriculum_draws_from_the_open_houses_only(world):
         env.with_open_houses(3)
 
 
+def test_goal_curriculum_draws_from_the_open_goals_only(world):
+    """`with_open_houses(0, g)` samples each house's pool goals 0..g-1 only, every start still in
+    the task's geodesic range; 0 opens every goal; g above the pool raises."""
+    env = world["env"]
+    num_goals = env.source.space.num_goals
+    keys = jax.random.split(jax.random.key(4), 512)
+    draw = lambda e: jax.jit(jax.vmap(lambda key: e.source.sample(key, TASK)))(keys)  # noqa: E731
+    few, every = draw(env.with_open_houses(0, 2)), draw(env.with_open_houses(0, 0))
+    assert set(np.asarray(few.goal).tolist()) == {0, 1}
+    assert set(np.asarray(every.goal).tolist()) == set(range(num_goals))
+    d = np.asarray(jax.vmap(env.source.distance)(few.house, few.goal, few.xy))
+    assert np.all((d >= TASK.min_geodesic - 1e-3) & (d <= TASK.max_geodesic + 1e-3))
+    with pytest.raises(ValueError, match=f"open_goals = {num_goals + 1}"):
+        env.with_open_houses(0, num_goals + 1)
+
+
 def test_goal_rgb_flag_and_brax_wrapper_shapes(world):
     """Traced, not compiled: the goal_rgb observation and brax's VmapWrapper composition."""
     from brax.envs.wrappers.training import VmapWrapper
