@@ -1,6 +1,6 @@
 """`python train.py` with no arguments: PSL on a laptop CPU in about 10 minutes.
 
-A few small houses, 32 px frames, a miniature ResNet, the shipped offline VLM `psljax/world-small`
+32 small houses, 32 px frames, a miniature ResNet, the shipped offline VLM `psljax/world-small`
 (trained on our world, so goal-view entropy, the support bank and text goals carry real semantics;
 goal views are rendered at its native 64 px), 16 envs; short episodes with near goals so that
 learning shows in the logs. `--config.clip.name=RN50 --config.clip.pretrained=openai` (or a
@@ -10,13 +10,16 @@ It learns visibly but cannot reach the issue 9 target in its budget. Its departu
 learnable encoder starts from a shipped pretrained file and stays frozen (`encoder_init`,
 `encoder_frozen`; pretrained by `psljax.encoder_pretrain` on place pairs in 512 training houses,
 where PSL starts from OVRL), the auxiliary goal-position loss (`agent.pointgoal=aux`: a
-training-only head predicts where the goal is; the policy never reads it), and time-limit steps
-treated as terminal (habitat-baselines). A frozen encoder needs no backward pass, so the 12-minute
-budget holds 245,760 steps (9 min 25 s alone on 2 AMD EPYC cores). On eval.py's default 500 val
-episodes (20 held-out 2-room houses, goals 1-3 m away) it reaches ImageNav success 21.8 % over
-3 training seeds (95 % interval 19.4-24.4; seeds 21.4, 21.7, 22.4), against 14.1 % (11.8-16.6)
-for the earlier default (encoder trained from a random start, 150k steps); random policy 2.9 %,
-forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind this.
+training-only head predicts where the goal is; the policy never reads it), time-limit steps
+treated as terminal (habitat-baselines), and a curriculum: episodes come from the first 4 of its
+32 training houses, with the first 8 of their 32 goal points, until 153,600 env steps, then from
+all (`env.curriculum_*`). Few goals let the policy take off early; many houses then keep it from
+memorising them. 399,360 steps took 10 min 1 s on a fresh clone alone on 2 AMD EPYC cores
+(set-up, the goal-view store and both compiles included). On eval.py's default 500 val episodes
+(20 held-out 2-room houses, goals 1-3 m away) it reaches ImageNav success 26.9 % over 3 training
+seeds (95 % interval 23.9-30.0; seeds 25.3, 29.1, 26.5), against 21.8 % (19.4-24.4) for the
+earlier default (4 houses with 8 goal points each throughout, 245,760 steps); random policy
+2.9 %, forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind this.
 """
 from configs.base import base_config
 
@@ -24,14 +27,14 @@ from configs.base import base_config
 def get_config():
     c = base_config()
     c.name = "default"
-    c.total_steps = 245_760                # 480 updates: about 12 minutes on 2 cores with the frozen encoder
+    c.total_steps = 399_360                # 780 updates: about 10 minutes on 2 cores with the frozen encoder
     c.encoder_init = "pretrained/encoder-default/encoder.npz"   # psljax.encoder_pretrain, train:512 houses
     c.encoder_frozen = True
     c.agent.update(encoder="resnet9", encoder_width=8, encoder_groups=4, encoder_size=32,
                    spm_hidden=(128,), spm_out=128, core_hidden=128, core_layers=1, pointgoal="aux")
     c.clip.update(name="psljax/world-small", pretrained=None)
-    c.env.update(houses="train:4", num_rooms=2, num_goals=8, image_size=32, max_steps=64,
-                 min_geodesic=1.0, max_geodesic=3.0)
+    c.env.update(houses="train:32", num_rooms=2, num_goals=32, image_size=32, max_steps=64,
+                 min_geodesic=1.0, max_geodesic=3.0, curriculum_houses=4, curriculum_goals=8, curriculum_steps=153_600)
     c.store.update(num_yaws=8, num_keep=4, image_size=64)
     c.ppo.update(num_envs=16, rollout_len=32, epochs=2, num_minibatches=2, lr=1e-3, max_grad_norm=0.5,
                  updates_per_chunk=5)

@@ -12,7 +12,8 @@ def get_config():
     c.agent.update(encoder_width=8, encoder_groups=4, encoder_size=16, spm_hidden=(32,), spm_out=32,
                    core="gru", core_hidden=64, core_layers=1, pointgoal="none")
     c.clip.update(name="tiny-vit", pretrained=None)
-    c.env.update(houses="train:1", num_rooms=2, num_goals=8, image_size=16, max_steps=32, max_geodesic=2.5)
+    c.env.update(houses="train:1", num_rooms=2, num_goals=8, image_size=16, max_steps=32, max_geodesic=2.5,
+                 curriculum_houses=0, curriculum_goals=0, curriculum_steps=0)   # the default's curriculum: off
     c.store.update(image_size=32)
     c.ppo.update(num_envs=8, rollout_len=16, updates_per_chunk=2)
     c.support_bank.enabled = False
