@@ -97,7 +97,8 @@ SCHEMA: dict[str, Rule] = {
     **{f"ppo.{k}": POSITIVE for k in ("num_envs", "rollout_len", "epochs", "num_minibatches", "updates_per_chunk")},
     "ppo.gamma": number(0, 1, lo_open=True), "ppo.gae_lambda": number(0, 1), "ppo.clip_eps": number(0, lo_open=True),
     "ppo.clip_value_loss": BOOL, "ppo.entropy_coef": number(0), "ppo.value_coef": number(0),
-    "ppo.lr": number(0, lo_open=True), "ppo.lr_decay": one_of(*LR_DECAYS), "ppo.adam_eps": number(0, lo_open=True), "ppo.weight_decay": number(0),
+    "ppo.lr": number(0, lo_open=True), "ppo.lr_decay": one_of(*LR_DECAYS), "ppo.lr_decay_from": integer(0),
+    "ppo.adam_eps": number(0, lo_open=True), "ppo.weight_decay": number(0),
     "ppo.max_grad_norm": number(0, lo_open=True), "ppo.normalize_advantages": BOOL, "ppo.aux_coef": number(0),
     "ppo.bc_coef": number(0),
     "ppo.truncation": one_of(*TRUNCATIONS),
@@ -164,6 +165,10 @@ def validate(config, *, resumed: bool = False) -> None:
         raise ValueError(f"env.curriculum_goals = {env.curriculum_goals}: must be below env.num_goals = "
                          f"{env.num_goals}, with env.curriculum_steps > 0 (it is {env.curriculum_steps}); "
                          f"0 opens every goal")
+    if config.ppo.lr_decay_from and not (config.ppo.lr_decay == "linear" and config.ppo.lr_decay_from < config.total_steps):
+        raise ValueError(f"ppo.lr_decay_from = {config.ppo.lr_decay_from}: a linear decay's start, so it needs "
+                         f"ppo.lr_decay = 'linear' (it is {config.ppo.lr_decay!r}) and a value below total_steps = "
+                         f"{config.total_steps}; 0 decays from the start")
     agent = agent_config(config.agent)
     if config.encoder_init and not (resumed or config.init_from):  # its meta only: the architecture it fits
         from psljax.encoder_pretrain import check_encoder_file
@@ -201,7 +206,7 @@ def check_init_from(config) -> None:
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
 ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "init_from": "", "ppo.bc_coef": 0.0,
               "ppo.lr_decay": "constant", "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
-              "env.curriculum_goals": 0,
+              "env.curriculum_goals": 0, "ppo.lr_decay_from": 0,
               "env.success_distance": 1.0, "store.zson_views": False}
 
 

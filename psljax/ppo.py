@@ -130,30 +130,32 @@ def freeze(params, encoder_frozen: bool):
     return {"params": dict(params["params"], encoder=jax.lax.stop_gradient(params["params"]["encoder"]))}
 
 
-def learning_rate(ppo, num_updates: int):
+def learning_rate(ppo, num_updates: int, decay_from: int = 0):
     """ppo.lr_decay's learning rate against the Adam step count c (epochs * num_minibatches steps an
-    update): 'constant' lr (REFERENCE.md's PPO); 'linear' lr * (1 - u / num_updates), with
-    u = floor(c / steps an update) the update in flight (habitat-baselines' use_linear_lr_decay,
-    PureJaxRL's anneal_lr). num_updates comes from this run's config.total_steps: a resume with
+    update): 'constant' lr (REFERENCE.md's PPO); 'linear' lr * clip(1 - (u - u0) / (num_updates - u0),
+    0, 1), with u = floor(c / steps an update) the update in flight and u0 = decay_from the update
+    the decay starts at (0: habitat-baselines' use_linear_lr_decay, PureJaxRL's anneal_lr; lr is
+    constant before u0). num_updates comes from this run's config.total_steps: a resume with
     another value moves the end."""
     if ppo.lr_decay == "constant":
         return ppo.lr
     if ppo.lr_decay != "linear":
         raise ValueError(f"ppo.lr_decay = {ppo.lr_decay!r}: expected one of {LR_DECAYS}")
     per_update = ppo.epochs * ppo.num_minibatches
-    return lambda count: ppo.lr * jnp.maximum(0.0, 1.0 - (count // per_update) / num_updates)
+    span = max(1, num_updates - decay_from)
+    return lambda count: ppo.lr * jnp.clip(1.0 - (count // per_update - decay_from) / span, 0.0, 1.0)
 
 
-def make_optimizer(ppo, num_updates: int, encoder_frozen: bool = False) -> optax.GradientTransformation:
+def make_optimizer(ppo, num_updates: int, encoder_frozen: bool = False, decay_from: int = 0) -> optax.GradientTransformation:
     """Global-norm clip, L2 weight decay added to the gradient (not to a frozen encoder), Adam
     (torch.optim.Adam semantics), the step scaled by `learning_rate` (its count is in the optimiser
     state, so a resumed run goes on where it stopped). num_updates: the run's updates, the
-    schedule's length."""
+    schedule's length; decay_from: the update a linear decay starts at."""
     return optax.chain(
         optax.clip_by_global_norm(ppo.max_grad_norm),
         optax.add_decayed_weights(ppo.weight_decay, mask=trainable if encoder_frozen else None),
         optax.scale_by_adam(eps=ppo.adam_eps),
-        optax.scale_by_learning_rate(learning_rate(ppo, num_updates)),
+        optax.scale_by_learning_rate(learning_rate(ppo, num_updates, decay_from)),
     )
 
 
@@ -284,7 +286,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     agent = policy.agent
     steps_per_update = n * p.rollout_len
     num_updates = max(1, int(config.total_steps) // steps_per_update)
-    tx = make_optimizer(p, num_updates, encoder_frozen)
+    tx = make_optimizer(p, num_updates, encoder_frozen, int(p.lr_decay_from) // steps_per_update)
 
     # One env state's shapes, traced without compiling, to check the observation contract.
     state_shape = jax.eval_shape(env.reset, jax.random.key(0))

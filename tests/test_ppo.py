@@ -94,21 +94,24 @@ def test_optimizer_matches_torch_adam_with_weight_decay_and_clipping():
     np.testing.assert_allclose(params["w"], tw.detach().numpy(), rtol=1e-5, atol=1e-7)
 
 
-def test_linear_lr_decay_matches_torch_adam_with_habitat_lambda_lr():
+@pytest.mark.parametrize("decay_from", [0, 2])
+def test_linear_lr_decay_matches_torch_adam_with_habitat_lambda_lr(decay_from):
     """ppo.lr_decay = 'linear': habitat-baselines' LambdaLR(1 - update / num_updates), stepped once
-    an update of epochs x num_minibatches Adam steps, in torch as the reference."""
+    an update of epochs x num_minibatches Adam steps, in torch as the reference; with decay_from
+    (ppo.lr_decay_from in updates) the rate stays lr until that update, then falls linearly to 0."""
     p = base_config().ppo
     p.update(lr_decay="linear", epochs=2, num_minibatches=2, lr=0.1)
-    num_updates, per_update = 3, 4
+    num_updates, per_update = 4, 4
     rng = np.random.default_rng(3)
     w0 = rng.normal(size=(4,)).astype(np.float32)
     grads = [rng.normal(size=(4,)).astype(np.float32) for _ in range(num_updates * per_update + per_update)]
-    tx = ppo.make_optimizer(p, num_updates=num_updates)
+    tx = ppo.make_optimizer(p, num_updates=num_updates, decay_from=decay_from)
     params = {"w": jnp.asarray(w0)}
     state = tx.init(params)
     tw = torch.nn.Parameter(torch.tensor(w0))
     opt = torch.optim.Adam([tw], lr=p.lr, eps=p.adam_eps, weight_decay=p.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda u: max(0.0, 1.0 - u / num_updates))
+    factor = lambda u: 1.0 if u < decay_from else max(0.0, 1.0 - (u - decay_from) / (num_updates - decay_from))  # noqa: E731
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     for i, g in enumerate(grads):
         updates, state = tx.update({"w": jnp.asarray(g)}, state, params)
         params = jax.tree.map(lambda a, b: a + b, params, updates)
