@@ -83,7 +83,7 @@ def base_config() -> ConfigDict:
         entropy_coef=0.01, value_coef=0.5,
         lr=2.25e-4,
         lr_decay="constant",               # constant (REFERENCE.md) | linear to 0 at total_steps (habitat-baselines' use_linear_lr_decay)
-        lr_decay_from=0,                   # env steps: a linear decay starts here (departure when > 0; constant before)
+        lr_decay_from=0,                   # env steps: a linear decay starts here (departure when > 0; constant before; never at or past total_steps)
         adam_eps=1e-5, weight_decay=1e-6, max_grad_norm=0.2,
         normalize_advantages=False,
         aux_coef=1.0,                      # weight of the pointgoal loss (agent.pointgoal = 'aux')

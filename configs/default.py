@@ -13,12 +13,15 @@ where PSL starts from OVRL), the auxiliary goal-position loss (`agent.pointgoal=
 training-only head predicts where the goal is; the policy never reads it), time-limit steps
 treated as terminal (habitat-baselines), and a curriculum: episodes come from the first 4 of its
 32 training houses, with the first 8 of their 32 goal points, until 153,600 env steps, then from
-all (`env.curriculum_*`). Few goals let the policy take off early; many houses then keep it from
-memorising them. 399,360 steps took 10 min 1 s on a fresh clone alone on 2 AMD EPYC cores
-(set-up, the goal-view store and both compiles included). On eval.py's default 500 val episodes
-(20 held-out 2-room houses, goals 1-3 m away) it reaches ImageNav success 26.9 % over 3 training
-seeds (95 % interval 23.9-30.0; seeds 25.3, 29.1, 26.5), against 21.8 % (19.4-24.4) for the
-earlier default (4 houses with 8 goal points each throughout, 245,760 steps); random policy
+all (`env.curriculum_*`), with a learning rate that stays constant until that switch and then
+decays linearly to 0 (`ppo.lr_decay_from`; set it anew if you move `env.curriculum_steps`). Few
+goals let the policy take off early; many houses then keep it from memorising them. 399,360 steps
+took 10 min 1 s on a fresh clone alone on 2 AMD EPYC cores (set-up, the goal-view store and both
+compiles included; measured before the decay, which costs nothing). On eval.py's default 500 val
+episodes (20 held-out 2-room houses, goals 1-3 m away) it reaches ImageNav success 28.4 % over 5
+training seeds (95 % interval 25.7-31.3; seeds 29.7, 29.4, 26.4, 28.2, 28.5), +3.2 (+0.6 to +5.9)
+over the same curriculum at a constant rate (25.2 %, the same seeds) and 21.8 % (19.4-24.4) for
+the earlier default (4 houses with 8 goal points each throughout, 245,760 steps); random policy
 2.9 %, forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind this.
 """
 from configs.base import base_config
@@ -37,7 +40,7 @@ def get_config():
                  min_geodesic=1.0, max_geodesic=3.0, curriculum_houses=4, curriculum_goals=8, curriculum_steps=153_600)
     c.store.update(num_yaws=8, num_keep=4, image_size=64)
     c.ppo.update(num_envs=16, rollout_len=32, epochs=2, num_minibatches=2, lr=1e-3, max_grad_norm=0.5,
-                 updates_per_chunk=5)
+                 updates_per_chunk=5, lr_decay="linear", lr_decay_from=c.env.curriculum_steps)  # decays from the switch
     c.support_bank.capacity = 10_000
     c.log.update(checkpoint_every=50_000, keep_checkpoints=2)
     return c

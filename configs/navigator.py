@@ -35,7 +35,8 @@ def get_config(row: str = ""):
     c.env.update(houses="train:512", num_rooms=0, num_goals=16, image_size=64, max_steps=160,
                  min_geodesic=1.0, max_geodesic=5.0,
                  curriculum_houses=0, curriculum_goals=0, curriculum_steps=0)   # the default's curriculum: off
-    c.ppo.update(num_envs=1024, rollout_len=32, epochs=2, num_minibatches=4, lr=5e-4, updates_per_chunk=10)
+    c.ppo.update(num_envs=1024, rollout_len=32, epochs=2, num_minibatches=4, lr=5e-4, updates_per_chunk=10,
+                 lr_decay="constant", lr_decay_from=0)   # the default's decay: off
     c.support_bank.capacity = 20_000       # <= 10 MB, so the shipped folder stays under 20 MB
     c.log.update(checkpoint_every=4_000_000, keep_checkpoints=1)
     return apply_ablation(c, row)

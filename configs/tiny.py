@@ -15,7 +15,7 @@ def get_config():
     c.env.update(houses="train:1", num_rooms=2, num_goals=8, image_size=16, max_steps=32, max_geodesic=2.5,
                  curriculum_houses=0, curriculum_goals=0, curriculum_steps=0)   # the default's curriculum: off
     c.store.update(image_size=32)
-    c.ppo.update(num_envs=8, rollout_len=16, updates_per_chunk=2)
+    c.ppo.update(num_envs=8, rollout_len=16, updates_per_chunk=2, lr_decay="constant", lr_decay_from=0)  # the default's decay: off
     c.support_bank.enabled = False
     c.log.update(checkpoint_every=512, keep_checkpoints=3, tensorboard=False)
     return c

@@ -165,10 +165,9 @@ def validate(config, *, resumed: bool = False) -> None:
         raise ValueError(f"env.curriculum_goals = {env.curriculum_goals}: must be below env.num_goals = "
                          f"{env.num_goals}, with env.curriculum_steps > 0 (it is {env.curriculum_steps}); "
                          f"0 opens every goal")
-    if config.ppo.lr_decay_from and not (config.ppo.lr_decay == "linear" and config.ppo.lr_decay_from < config.total_steps):
+    if config.ppo.lr_decay_from and config.ppo.lr_decay != "linear":
         raise ValueError(f"ppo.lr_decay_from = {config.ppo.lr_decay_from}: a linear decay's start, so it needs "
-                         f"ppo.lr_decay = 'linear' (it is {config.ppo.lr_decay!r}) and a value below total_steps = "
-                         f"{config.total_steps}; 0 decays from the start")
+                         f"ppo.lr_decay = 'linear' (it is {config.ppo.lr_decay!r}); 0 turns it off")
     agent = agent_config(config.agent)
     if config.encoder_init and not (resumed or config.init_from):  # its meta only: the architecture it fits
         from psljax.encoder_pretrain import check_encoder_file

@@ -113,7 +113,6 @@ TRAIN_OVERRIDES = [
     ("env.curriculum_goals=8 env.curriculum_steps=512", "env.curriculum_goals = 8: must be below env.num_goals = 8"),
     ("env.curriculum_goals=4", "env.curriculum_goals = 4: must be below env.num_goals = 8, with env.curriculum_steps > 0"),
     ("ppo.lr_decay_from=512", "ppo.lr_decay_from = 512: a linear decay's start, so it needs ppo.lr_decay = 'linear'"),
-    ("ppo.lr_decay=linear ppo.lr_decay_from=100000000", "ppo.lr_decay_from = 100000000: a linear decay's start"),
     ("env.max_geodesic=0.5", "env.max_geodesic = 0.5: must be > env.min_geodesic"),
     ("store.num_keep=1000", "store.num_keep = 1000"),
     ("store.pitches_deg=(100,)", "store.pitches_deg = (100,)"),

@@ -127,6 +127,16 @@ def test_linear_lr_decay_matches_torch_adam_with_habitat_lambda_lr(decay_from):
     assert not np.allclose(last, w0)
 
 
+def test_lr_decay_that_starts_at_or_past_the_end_never_starts():
+    """A shortened run of a recipe whose decay starts later (the default's, from its curriculum
+    switch) keeps the constant rate throughout."""
+    p = base_config().ppo
+    p.update(lr_decay="linear", epochs=2, num_minibatches=2, lr=0.1)
+    rate = ppo.learning_rate(p, num_updates=4, decay_from=6)
+    np.testing.assert_allclose([float(rate(c)) for c in range(0, 28)], 0.1, rtol=1e-6)
+    assert float(ppo.learning_rate(p, num_updates=8, decay_from=6)(7 * 4)) < 0.1
+
+
 def test_unknown_lr_decay_is_named():
     p = base_config().ppo
     p.lr_decay = "cosine"
