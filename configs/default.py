@@ -16,8 +16,8 @@ treated as terminal (habitat-baselines), and a curriculum: episodes come from th
 all (`env.curriculum_*`), with a learning rate that stays constant until that switch and then
 decays linearly to 0 (`ppo.lr_decay_from`; set it anew if you move `env.curriculum_steps`). Few
 goals let the policy take off early; many houses then keep it from memorising them. 399,360 steps
-took 10 min 1 s on a fresh clone alone on 2 AMD EPYC cores (set-up, the goal-view store and both
-compiles included; measured before the decay, which costs nothing). On eval.py's default 500 val
+took 9 min 37 s on a fresh clone alone on 2 AMD EPYC cores (set-up, the goal-view store and both
+compiles included). On eval.py's default 500 val
 episodes (20 held-out 2-room houses, goals 1-3 m away) it reaches ImageNav success 28.4 % over 5
 training seeds (95 % interval 25.7-31.3; seeds 29.7, 29.4, 26.4, 28.2, 28.5), +3.2 (+0.6 to +5.9)
 over the same curriculum at a constant rate (25.2 %, the same seeds) and 21.8 % (19.4-24.4) for
