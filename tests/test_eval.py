@@ -284,6 +284,27 @@ def test_scan_and_climb_follows_its_script(agent):
     assert 2 in stopped and len(set(stopped)) > 1, stopped  # envs STOP after different numbers of scans
 
 
+def test_goal_knowledge_records_the_evaluated_episodes(agent, data_dir):
+    """scripts/goal_knowledge.py: its rollout takes evaluate's actions (same keys), so each episode's
+    running steps equal evaluate's num_steps and its first pointgoal is the env's at the start; its
+    AUC is the pair count of a double loop, and its centring subtracts each episode's mean."""
+    script = load_script("goal_knowledge")
+    prep = ev.prepare(agent, "imagenav", episodes_path=str(data_dir / "imagenav" / "val.json.gz"), max_steps=MAX_STEPS)
+    d = script.rollout(agent, prep)
+    res = ev.evaluate(agent.policy, agent.params, prep.dataset, prep.settings, seed=0, progress=False)
+    np.testing.assert_array_equal(d["valid"].sum(0), res.metrics["num_steps"])
+    starts, _ = ev._start(ev.eval_env(prep.dataset, prep.settings), jnp.arange(4, dtype=jnp.int32), jax.random.key(0))
+    np.testing.assert_allclose(d["pointgoal"][0], np.asarray(starts.obs["pointgoal"]), atol=1e-6)
+    rng = np.random.default_rng(0)
+    score, positive = rng.integers(0, 5, 40).astype(float), rng.random(40) < 0.4
+    pairs = [1.0 if a > b else 0.5 if a == b else 0.0 for a in score[positive] for b in score[~positive]]
+    assert script.auc(score, positive) == pytest.approx(np.mean(pairs))
+    z, g, episode = rng.normal(size=(12, 5)), rng.normal(size=(12, 5)), np.repeat([0, 1, 2], 4)
+    cos = np.array([z[i] @ g[i] / np.linalg.norm(z[i]) / np.linalg.norm(g[i]) for i in range(12)])
+    want = np.concatenate([cos[episode == e] - cos[episode == e].mean() for e in range(3)])
+    np.testing.assert_allclose(script.centred_cos(z, g, episode), want, atol=1e-12)
+
+
 def test_gvs_goals_picks_the_lowest_entropy_view(run_dir, data_dir, tmp_path):
     """scripts/gvs_goals.py: each ImageNav goal becomes the candidate view (the run's store grid
     around the house's base yaws) of lowest Eq. 1 entropy, found here by rendering every candidate
