@@ -88,6 +88,12 @@ def position_errors(pred, true) -> dict:
             "near_accuracy": float(((pred[:, 0] < NEAR_M) == (rho < NEAR_M)).mean())}
 
 
+def evaluate_episodes(prep):
+    """The device episodes (goal cameras included) of prep's dataset."""
+    from envs import episodes as episodes_lib
+    return episodes_lib.build_eval_episodes(prep.episodes, prep.scenes)
+
+
 def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
     """Probe 3 (module docstring): prints the AUCs per frame size."""
     import jax
@@ -131,11 +137,6 @@ def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
         cc = centred_cos(np.concatenate(z), goal[ep], ep)
         print(f"  {size} px, {len(rows)} poses: AUC within {NEAR_M:g} m {auc(cc, near):.3f}; within {NEAR_M:g} m "
               f"and heading within 45 deg of the goal view's {auc(cc, near & same_heading):.3f}")
-
-
-def evaluate_episodes(prep):
-    from envs import episodes as episodes_lib
-    return episodes_lib.build_eval_episodes(prep.episodes, prep.scenes)
 
 
 def localiser_features(d: dict) -> np.ndarray:
@@ -198,6 +199,13 @@ def main(argv=None):
     p.add_argument("--poses", type=int, default=24, help="uniform poses per episode for probe 3 (0: skip)")
     p.add_argument("--fit-houses", default=None, help="training houses (env.houses form) for the fitted localisers")
     args = p.parse_args(argv)
+    if args.poses < 0:
+        p.error(f"--poses {args.poses}: must be >= 0")
+    if args.fit_houses:
+        try:
+            parse_houses(args.fit_houses)  # a bad spec fails here, before any rollout
+        except ValueError as err:
+            p.error(f"--fit-houses: {err}")
     run = policy.load_policy(args.run, evaluate.resolve_checkpoint(args.run, "latest"))
     prep = evaluate.prepare(run, "imagenav", episodes_path=args.episodes)
     d = rollout(run, prep)
