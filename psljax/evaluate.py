@@ -340,7 +340,6 @@ def default_episodes(run_dir: str, task: str, config, split: str = "val", *, num
     import os
 
     from envs.scene import house_seeds
-    from psljax import experiment
     from psljax.config_check import parse_houses
     check_split(split)
     kind = TASKS[task][0]
@@ -350,15 +349,24 @@ def default_episodes(run_dir: str, task: str, config, split: str = "val", *, num
     path = os.path.join(run_dir, "eval", "datasets", kind, f"{split}.json.gz")
     if not os.path.exists(path):
         seeds = (house_seeds("val", num_houses) if split == "val" else parse_houses(config.env.houses)[:num_houses])
-        scenes = [experiment.make_house(config, s) for s in seeds]
-        task_cfg = TaskConfig(min_geodesic=float(config.env.min_geodesic), max_geodesic=float(config.env.max_geodesic))
-        data = episodes_lib.generate_dataset(kind, scenes, num_episodes, 0, task_cfg)
-        os.makedirs(os.path.join(os.path.dirname(path), "scenes"), exist_ok=True)
-        for s in scenes:
-            with open(os.path.join(os.path.dirname(path), "scenes", f"{s.seed}.json"), "w") as f:
-                f.write(s.to_json())
-        episodes_lib.write_dataset(path, data)
+        write_episodes(path, kind, config, seeds, num_episodes)
     return path
+
+
+def write_episodes(path: str, kind: str, config, seeds: list[int], num_episodes: int) -> None:
+    """Generate `num_episodes` episodes of `kind` in the houses of `seeds` (built as the run's
+    config builds them, with its geodesic range) and write them to `path`, their scenes/ beside."""
+    import os
+
+    from psljax import experiment
+    scenes = [experiment.make_house(config, s) for s in seeds]
+    task_cfg = TaskConfig(min_geodesic=float(config.env.min_geodesic), max_geodesic=float(config.env.max_geodesic))
+    data = episodes_lib.generate_dataset(kind, scenes, num_episodes, 0, task_cfg)
+    os.makedirs(os.path.join(os.path.dirname(path), "scenes"), exist_ok=True)
+    for s in scenes:
+        with open(os.path.join(os.path.dirname(path), "scenes", f"{s.seed}.json"), "w") as f:
+            f.write(s.to_json())
+    episodes_lib.write_dataset(path, data)
 
 
 class Prepared(NamedTuple):

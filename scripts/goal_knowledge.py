@@ -81,17 +81,13 @@ def centred_cos(z, goal, episode):
 
 
 def position_errors(pred, true) -> dict:
+    """Errors of predicted (rho, cos phi, sin phi) rows (N, 3) against the true ones."""
+    from envs.physics import wrap_angle
     rho, phi = true[:, 0], np.arctan2(true[:, 2], true[:, 1])
-    err = np.abs((np.arctan2(pred[:, 2], pred[:, 1]) - phi + np.pi) % (2 * np.pi) - np.pi)
+    err = np.abs(wrap_angle(np.arctan2(pred[:, 2], pred[:, 1]) - phi))
     return {"mse": float(((pred - true) ** 2).sum(-1).mean()), "rho_mae": float(np.abs(pred[:, 0] - rho).mean()),
             "bearing_median_deg": float(np.degrees(np.median(err))),
             "near_accuracy": float(((pred[:, 0] < NEAR_M) == (rho < NEAR_M)).mean())}
-
-
-def evaluate_episodes(prep):
-    """The device episodes (goal cameras included) of prep's dataset."""
-    from envs import episodes as episodes_lib
-    return episodes_lib.build_eval_episodes(prep.episodes, prep.scenes)
 
 
 def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
@@ -102,9 +98,10 @@ def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
     from envs import render
     from envs.config import AgentConfig
     from envs.geodesic import footprint_boxes, rect_distance
+    from envs.physics import wrap_angle
     from envs.scene import stack_scenes
     from psljax.clip import encode_image
-    ev = evaluate_episodes(prep)
+    ev = prep.dataset.source.episodes
     goal = np.asarray(prep.dataset.source.goal)
     house, gpos, gyaw = np.asarray(ev.house), np.asarray(ev.camera_position), np.asarray(ev.camera_yaw)
     hfov = float(np.asarray(ev.camera_hfov_deg)[0])
@@ -121,7 +118,7 @@ def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
     ep = rows[:, 0].astype(int)
     packed = jax.tree.map(jnp.asarray, stack_scenes(prep.scenes))
     near = rows[:, 4] < NEAR_M
-    same_heading = np.abs((rows[:, 3] - gyaw[ep] + np.pi) % (2 * np.pi) - np.pi) < np.radians(45)
+    same_heading = np.abs(wrap_angle(rows[:, 3] - gyaw[ep])) < np.radians(45)
     for size in sizes:
         @jax.jit
         def embed(idx, xy, yaw):
@@ -189,9 +186,7 @@ def fit_localisers(train: dict, val: dict, steps: int = 3000, seed: int = 0) -> 
 
 @cli
 def main(argv=None):
-    from envs import episodes as episodes_lib
-    from envs.config import TaskConfig
-    from psljax import evaluate, experiment, policy
+    from psljax import evaluate, policy
     from psljax.config_check import parse_houses
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run")
@@ -227,15 +222,7 @@ def main(argv=None):
         seeds = parse_houses(args.fit_houses)
         path = os.path.join(args.run, "eval", "datasets", "imagenav", f"fit-{args.fit_houses.replace(':', '_')}.json.gz")
         if not os.path.exists(path):
-            scenes = [experiment.make_house(run.config, s) for s in seeds]
-            cfg = run.config.env
-            data = episodes_lib.generate_dataset("imagenav", scenes, 4 * len(seeds), 0, TaskConfig(
-                min_geodesic=float(cfg.min_geodesic), max_geodesic=float(cfg.max_geodesic)))
-            os.makedirs(os.path.join(os.path.dirname(path), "scenes"), exist_ok=True)
-            for s in scenes:
-                with open(os.path.join(os.path.dirname(path), "scenes", f"{s.seed}.json"), "w") as f:
-                    f.write(s.to_json())
-            episodes_lib.write_dataset(path, data)
+            evaluate.write_episodes(path, "imagenav", run.config, seeds, 4 * len(seeds))
         train = rollout(run, evaluate.prepare(run, "imagenav", episodes_path=path))
         print(f"4. localisers fitted on {train['valid'].sum()} steps in {len(seeds)} houses, on the val steps:")
         for kind, errs in fit_localisers(train, d).items():
