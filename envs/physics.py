@@ -196,6 +196,8 @@ def free_start_poses(scenes: Sequence[Scene], num: int, rng: np.random.Generator
     xy = np.zeros((num, 2), np.float32)
     for s, scene in enumerate(scenes):
         rows = np.flatnonzero(index == s)
+        if len(rows) == 0:  # fewer poses than scenes: this one drew none
+            continue
         boxes, _ = footprint_boxes(scene, agent.height)
         rects = np.array([r.rect for r in scene.rooms])
         found = []

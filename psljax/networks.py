@@ -168,6 +168,11 @@ def rms_normalize(z):
     return l2_normalize(z) * jnp.sqrt(z.shape[-1])
 
 
+def embed_scale(embed_norm: str):
+    """The map agent.embed_norm applies to z_S and z_G where the agent reads them (EMBED_NORMS)."""
+    return rms_normalize if embed_norm == "rms" else (lambda z: z)
+
+
 class ObservationEncoder(nn.Module):
     """Learnable image encoder z_O: resize to `image_size`, ResNet, then one of
       pool = "spatial" (habitat-baselines' ResNetEncoder, as in ZSON and PSL): a 3x3 conv compresses
@@ -347,7 +352,7 @@ class NavAgent(nn.Module):
         first = obs["first"]
         t, b = first.shape
         flat = lambda x: x.reshape((t * b,) + x.shape[2:])  # noqa: E731
-        scale = rms_normalize if c.embed_norm == "rms" else lambda z: z  # noqa: E731
+        scale = embed_scale(c.embed_norm)
         goal = scale(flat(obs["goal"])) if "goal" in c.inputs else None
         z_s = scale(flat(obs["z_s"])) if "z_s" in c.inputs else None
         cond = goal if c.encoder_film else None  # what the learnable encoder is conditioned on

@@ -189,3 +189,106 @@ def test_the_shipped_default_encoder_tells_unseen_places_apart():
         hits[name] = np.mean([float(jnp.mean(jnp.argmax(za[s:s + 128] @ zb[s:s + 128].T, -1) == jnp.arange(128)))
                               for s in (0, 128)])
     assert hits["shipped"] > 0.6 and hits["shipped"] > hits["random"] + 0.3, hits
+
+
+LOCALISE = ep.PretrainSettings(objective="localise", pairs=128, steps=40, batch=32, lr=3e-3, views_per_goal=8,
+                               radius_m=2.0, seed=0)
+
+
+def test_goal_views_and_their_places_in_the_agents_frame():
+    """Blocks of views_per_goal rows share one goal view (at one of the store's pitches, where an
+    agent fits); agent views stand within radius_m of it where an agent fits; pointgoal equals a
+    per-row loop."""
+    scenes = [generate_house(s, num_rooms=2) for s in (0, 1)]
+    agent = AgentConfig()
+    q = ep.sample_goal_views(scenes, 200, np.random.default_rng(0), LOCALISE, agent, (0.0, -30.0, 30.0))
+    for key in ("scene", "xy_g", "yaw_g", "pitch_g"):
+        block = q[key].reshape((25, 8) + q[key].shape[1:])
+        assert (block == block[:, :1]).all(), key
+    assert set(np.round(np.degrees(q["pitch_g"])).tolist()) == {0.0, -30.0, 30.0}
+    dist = np.linalg.norm(q["xy"] - q["xy_g"], axis=1)
+    assert dist.max() <= LOCALISE.radius_m + 1e-5 and (dist > 0).mean() > 0.9 and (dist < 1).mean() > 0.2
+    for s, sc in enumerate(scenes):
+        boxes, _ = footprint_boxes(sc, agent.height)
+        rows = q["scene"] == s
+        assert rect_distance(q["xy"][rows], boxes).min() > agent.radius + agent.clearance
+        assert rect_distance(q["xy_g"][rows], boxes).min() > agent.radius + agent.clearance
+    for i in range(200):
+        dx, dy = q["xy_g"][i] - q["xy"][i]
+        phi = np.arctan2(dy, dx) - q["yaw"][i]
+        np.testing.assert_allclose(q["pointgoal"][i], [np.hypot(dx, dy), np.cos(phi), np.sin(phi)], atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def localiser_file(tmp_path_factory):
+    """A real, short 'localise' pretraining of the tiny recipe's FiLM encoder (embed_norm 'rms', so
+    the conditioning's scale matters) on two real houses with the tiny VLM, written to disk."""
+    from envs.config import GOAL_VIEW_HFOV_DEG
+    config = get_config()
+    config.agent.encoder_film, config.agent.embed_norm = True, "rms"
+    acfg = networks.agent_config(config.agent)
+    scenes = [generate_house(s, num_rooms=2) for s in (0, 1)]
+    q = ep.sample_goal_views(scenes, LOCALISE.pairs, np.random.default_rng(0), LOCALISE)
+    cam = dict(hfov_deg=float(config.env.hfov_deg), camera_height=AgentConfig().camera_height, batch=64)
+    rgb = ep.render_views(scenes, q["scene"], q["xy"], q["yaw"], q["pitch"], image_size=int(config.env.image_size), **cam)
+    goal = ep.render_views(scenes, q["scene"], q["xy_g"], q["yaw_g"], q["pitch_g"],
+                           image_size=int(config.store.image_size), **{**cam, "hfov_deg": GOAL_VIEW_HFOV_DEG})
+    z_g = ep.goal_embeddings(experiment.load_vlm(config), goal)
+    params, losses = ep.pretrain_localiser(acfg, rgb, z_g, q["pointgoal"], LOCALISE, progress=False)
+    path = str(tmp_path_factory.mktemp("loc") / "localiser.npz")
+    ep.save_encoder(path, params, ep.encoder_meta(acfg))
+    return config, path, params, losses, rgb, z_g, q["pointgoal"]
+
+
+def test_localiser_pretraining_fits_and_its_errors_match_a_loop(localiser_file):
+    config, _, params, losses, rgb, z_g, target = localiser_file
+    assert np.isfinite(losses).all()
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])   # from p_hat ~ 0 to better than that
+    acfg = networks.agent_config(config.agent)
+    constant = np.median(target, 0)
+    got = ep.localisation_errors(acfg, params, rgb, z_g, target, constant, batch=48)
+    pred = np.asarray(ep.LocaliserNet(acfg, LOCALISE.proj_dim).apply(params, jnp.asarray(rgb, jnp.float32), z_g))
+    near = target[:, 0] < 1.0
+    assert 0 < near.sum() < len(near)
+    pairs = [(1.0 if a > b else 0.5 if a == b else 0.0) for a in -pred[near, 0] for b in -pred[~near, 0]]
+    np.testing.assert_allclose(got["auc_near"], np.mean(pairs), rtol=1e-6)
+    np.testing.assert_allclose(got["mse"], np.mean(np.sum((pred - target) ** 2, -1)), rtol=1e-5)
+    np.testing.assert_allclose(got["mse_constant"], np.mean(np.sum((constant - target) ** 2, -1)), rtol=1e-6)
+
+
+def test_the_agent_conditions_a_localiser_encoder_as_its_pretraining_did(localiser_file, tmp_path):
+    """Started from the file, the agent's z_O of a frame and a goal embedding (through NavAgent,
+    which scales z_G by agent.embed_norm) equals the pretrained encoder's on the same pair."""
+    config, path, params, _, rgb, z_g, _ = localiser_file
+    config = config.copy_and_resolve_references()
+    config.encoder_init = path
+    config_check.validate(config)
+    ex = experiment.build(config, cache_dir=str(tmp_path))
+    trainer = ppo.make_train(config, ex.env, ex.clip_fn)
+    runner = training.initial_runner(trainer, config, jax.random.key(0), experiment.frozen_params(ex, config))
+    acfg = networks.agent_config(config.agent)
+    agent = networks.NavAgent(acfg)
+    obs = networks.dummy_obs(acfg, 4, rgb.shape[1:3], z_g.shape[1], ex.clip.embed_dim)
+    obs.update(rgb=jnp.asarray(rgb[None, :4], jnp.float32), goal=jnp.asarray(z_g[None, :4]))
+    _, sown = agent.apply(runner.learner.params, obs, agent.initial_carry(4), mutable=["intermediates"])
+    _, seen = ep.LocaliserNet(acfg, LOCALISE.proj_dim).apply(params, jnp.asarray(rgb[:4], jnp.float32),
+                                                              jnp.asarray(z_g[:4]), capture_intermediates=True)
+    want = seen["intermediates"]["encoder"]["__call__"][0]   # the encoder's output inside the pretraining net
+    np.testing.assert_allclose(sown["intermediates"]["z_o"][0], want, rtol=1e-5, atol=1e-5)
+    plain = networks.observation_encoder(acfg).apply({"params": params["params"]["encoder"]},
+                                                     jnp.asarray(rgb[:4], jnp.float32), jnp.asarray(z_g[:4]))
+    assert np.abs(np.asarray(plain) - np.asarray(want)).max() > 1e-3   # the scale of z_G matters here
+
+
+def test_bad_localise_settings_and_files_are_named(localiser_file):
+    _, path, _, _, rgb, z_g, target = localiser_file
+    with pytest.raises(ValueError, match="objective = 'places' must be one of"):
+        ep.PretrainSettings(objective="places")
+    with pytest.raises(ValueError, match="radius_m = 0.0 must be in"):
+        ep.PretrainSettings(objective="localise", radius_m=0.0)
+    with pytest.raises(ValueError, match="needs agent.encoder_film = True"):
+        ep.pretrain_localiser(networks.agent_config(get_config().agent), rgb, z_g, target, LOCALISE, progress=False)
+    config = get_config()
+    config.encoder_init = path
+    with pytest.raises(ValueError, match="pretrained for agent.encoder_film = True, but this agent has False"):
+        config_check.validate(config)

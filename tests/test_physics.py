@@ -128,6 +128,18 @@ def test_mjx_verdict_matches_reference(houses, world, slots):
         assert 0.05 < blocked.mean() < 0.95  # both verdicts occur
 
 
+def test_free_start_poses_clear_and_fewer_than_scenes(houses):
+    """Every pose clears the proxies by radius + 2 clearance (loop reference); one pose over two
+    scenes leaves a scene with none, which once failed on an empty assignment."""
+    index, xy = free_start_poses(houses, 64, np.random.default_rng(0))
+    assert set(index) == {0, 1}
+    for s, scene in enumerate(houses):
+        assert (clearance_reference(xy[index == s], scene) > AGENT.radius + 2 * AGENT.clearance - 1e-5).all()
+    index, xy = free_start_poses(houses, 1, np.random.default_rng(0))
+    assert index.shape == (1,) and xy.shape == (1, 2)
+    assert clearance_reference(xy, houses[index[0]])[0] > AGENT.radius + 2 * AGENT.clearance - 1e-5
+
+
 @pytest.fixture(scope="module")
 def rollout(houses, world, template):
     n, steps = 8, 300
