@@ -36,6 +36,7 @@ def base_config() -> ConfigDict:
         encoder_pool="gap",                # gap | spatial (habitat ResNetEncoder compression + flatten)
         spm_product=False,                 # departure: SPM also reads z_S * z_G
         encoder_film=False,                # departure: the learnable encoder is FiLM-conditioned on z_G
+        encoder_goal_head=0,               # departure: > 0 appends the encoder's goal-position guess to z_O
         embed_norm="raw",                  # raw (paper) | rms (departure): networks.EMBED_NORMS
         goal_cosine=False,                 # departure: the core also reads cos(z_S, z_G)
         pointgoal="none",                  # none | oracle (diagnostic) | aux (departure): networks.POINTGOALS

@@ -22,7 +22,8 @@ goal-view store renders them (its size and pitches, GOAL_VIEW_HFOV_DEG) at rando
 agent fits; `views_per_goal` agent views stand within `radius_m` of
 each (distance uniform in [0, radius_m], so near views are dense). z_O then carries "the goal is
 there, about this far", a cue that the frozen VLM's embeddings alone give only at the goal
-view's own pose (docs/LEARNING.md). The head is dropped after pretraining.
+view's own pose (docs/LEARNING.md). The head is dropped after pretraining, unless it is the
+encoder's own (agent.encoder_goal_head > 0): then the agent reads its guess p_hat beside z_O.
 
   python -m psljax.encoder_pretrain --config=configs/default.py --houses train:256 --out FILE
 
@@ -57,7 +58,7 @@ from psljax.clip import l2_normalize
 # NetworkConfig fields that fix the encoder's params; a file made for others is refused. Files
 # written before encoder_film was one of them were made without it (its default).
 ENCODER_FIELDS = ("encoder", "encoder_width", "encoder_groups", "encoder_size", "embed_dim", "encoder_pool",
-                  "encoder_film")
+                  "encoder_film", "encoder_goal_head")
 OBJECTIVES = ("place", "localise")
 PITCH_CHOICES = (0.0, -1.0, 1.0)   # pitch of a pair in tilt steps (the agent mostly looks level)
 PITCH_PROBS = (0.7, 0.15, 0.15)
@@ -202,7 +203,9 @@ def goal_embeddings(clip, frames: np.ndarray, batch: int = 512) -> np.ndarray:
 
 class LocaliserNet(nn.Module):
     """The agent's observation encoder FiLM-conditioned on z_G (scaled as the agent scales it), then
-    a head: rgb (N, H, W, 3), z_g (N, D) unit -> p_hat (N, 3), the goal view's (rho, cos phi, sin phi)."""
+    a head: rgb (N, H, W, 3), z_g (N, D) unit -> p_hat (N, 3), the goal view's (rho, cos phi, sin phi).
+    The head is the encoder's own (agent.encoder_goal_head > 0: it stays in the file and the agent
+    reads p_hat) or else one of width `hidden` (dropped after pretraining)."""
 
     cfg: networks.NetworkConfig
     hidden: int
@@ -210,6 +213,8 @@ class LocaliserNet(nn.Module):
     @nn.compact
     def __call__(self, rgb, z_g):
         z = networks.observation_encoder(self.cfg, "encoder")(rgb, networks.embed_scale(self.cfg.embed_norm)(z_g))
+        if self.cfg.encoder_goal_head:
+            return z[:, -3:]
         return nn.Dense(3, name="head_out")(nn.relu(nn.Dense(self.hidden, name="head_hidden")(z)))
 
 
@@ -294,6 +299,9 @@ def pretrain(agent_cfg: networks.NetworkConfig, rgb_a, rgb_b, settings: Pretrain
     """Train PretrainNet on the place pairs (N, H, W, 3) with InfoNCE: (its params, the loss of
     every step); augment_cfg: (jitter, pad) of RL's augmentation, None for none."""
     check_encodable(agent_cfg, "encoder pretraining")
+    if agent_cfg.encoder_goal_head:
+        raise ValueError("encoder pretraining: objective 'place' needs agent.encoder_goal_head = 0 (its head is "
+                         "trained by objective 'localise')")
     net = PretrainNet(agent_cfg, settings.proj_dim)
     params = net.init(jax.random.key(settings.seed), jnp.asarray(rgb_a[:2], jnp.float32))
     return _fit(params, lambda p, b: info_nce(net.apply(p, b["a"]), net.apply(p, b["b"]), settings.tau),
@@ -320,7 +328,8 @@ def localisation_errors(agent_cfg: networks.NetworkConfig, params, rgb, z_g, tar
     """On held-out samples: MSE of LocaliserNet's p_hat and of the constant guess `constant` (3,),
     and the AUC with which -rho_hat tells samples within 1 m from the rest (0.5: no cue)."""
     from scipy.stats import rankdata
-    net = LocaliserNet(agent_cfg, params["params"]["head_hidden"]["kernel"].shape[-1])
+    inner = params["params"]
+    net = LocaliserNet(agent_cfg, inner["head_hidden"]["kernel"].shape[-1] if "head_hidden" in inner else 0)
     apply = jax.jit(net.apply)
     pred = np.concatenate([np.asarray(apply(params, jnp.asarray(rgb[i:i + batch], jnp.float32),
                                             jnp.asarray(z_g[i:i + batch]))) for i in range(0, len(rgb), batch)])

@@ -184,6 +184,10 @@ class ObservationEncoder(nn.Module):
     rgb (N, H, W, C) in [0, 1] -> (N, out_dim). Inputs are normalised per channel to mean 0.5.
     cond (N, D), optional: FiLM-conditions the output of every ResNet stage on it (the goal
     embedding z_G with agent.encoder_film).
+    goal_head > 0 (agent.encoder_goal_head, a departure): a head (Linear goal_head, ReLU, Linear 3)
+    on that output predicts where the goal view was taken, p_hat = (rho, cos phi, sin phi) in the
+    agent's frame (pretrained by `encoder_pretrain --objective localise`), and the encoder returns
+    [z, p_hat] (N, out_dim + 3), so the agent reads the prediction itself.
     """
 
     arch: str = "resnet9"
@@ -193,9 +197,17 @@ class ObservationEncoder(nn.Module):
     out_dim: int = 128
     pool: str = "gap"
     dtype: Any = jnp.float32
+    goal_head: int = 0
 
     @nn.compact
     def __call__(self, rgb, cond=None):
+        z = self._embed(rgb, cond)
+        if not self.goal_head:
+            return z
+        p_hat = nn.Dense(3, name="goal_head_out")(nn.relu(nn.Dense(self.goal_head, name="goal_head_hidden")(z)))
+        return jnp.concatenate([z, p_hat], -1)
+
+    def _embed(self, rgb, cond):
         if rgb.shape[1:3] != (self.image_size, self.image_size):
             rgb = jax.image.resize(rgb, (rgb.shape[0], self.image_size, self.image_size, rgb.shape[-1]),
                                    "bilinear")
@@ -263,6 +275,7 @@ class NetworkConfig:
     spm_out: int = 1024             # z_SP; paper ablation best of {256, 1024, 2048}
     spm_product: bool = False       # departure: SPM also reads z_S * z_G (a linear layer can then sum it to the cosine)
     encoder_film: bool = False      # departure: z_O = enc(rgb | z_G), FiLM on z_G after each ResNet stage
+    encoder_goal_head: int = 0      # departure: > 0 appends the encoder's goal-position guess to z_O (ObservationEncoder.goal_head)
     pointgoal: str = "none"         # POINTGOALS
     goal_fusion: str = "late"       # GOAL_FUSIONS
     embed_norm: str = "raw"         # EMBED_NORMS: scale of z_S and z_G where the agent reads them
@@ -287,6 +300,8 @@ class NetworkConfig:
             ("dtype", self.dtype in ("float32", "bfloat16"), "'float32' or 'bfloat16'"),
             ("encoder_film", not self.encoder_film or self.kind in OBSERVATION_ENCODER_KINDS,
              "false for kind 'semantic_only' or 'layout_only' (no goal-conditioned encoder)"),
+            ("encoder_goal_head", self.encoder_goal_head >= 0 and (not self.encoder_goal_head or self.encoder_film),
+             ">= 0, and 0 unless encoder_film is true (the head guesses where the goal is from z_G)"),
             ("goal_cosine", not self.goal_cosine or self.kind in ("psl", "semantic_only"),
              "false for kind 'zson' or 'layout_only' (no z_S)"),
             ("encoder_width", self.encoder_width % self.encoder_groups == 0,
@@ -320,7 +335,7 @@ def observation_encoder(c: NetworkConfig, name: str = "encoder") -> ObservationE
     """The learnable encoder z_O that a NavAgent of architecture `c` builds under `name` (its
     pretraining, `psljax.encoder_pretrain`, builds the same one)."""
     return ObservationEncoder(c.encoder, c.encoder_width, c.encoder_groups, c.encoder_size,
-                              c.embed_dim, c.encoder_pool, jnp.dtype(c.dtype), name=name)
+                              c.embed_dim, c.encoder_pool, jnp.dtype(c.dtype), c.encoder_goal_head, name=name)
 
 
 class NavAgent(nn.Module):

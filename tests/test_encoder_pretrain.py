@@ -292,3 +292,33 @@ def test_bad_localise_settings_and_files_are_named(localiser_file):
     config.encoder_init = path
     with pytest.raises(ValueError, match="pretrained for agent.encoder_film = True, but this agent has False"):
         config_check.validate(config)
+
+
+def test_an_encoder_goal_head_hands_the_agent_its_guess(localiser_file, tmp_path):
+    """With agent.encoder_goal_head the pretraining's head is the encoder's own: the file keeps it,
+    and the agent started from it reads z_O = [z, p_hat] with p_hat the pretraining net's guess."""
+    config, _, _, _, rgb, z_g, target = localiser_file
+    config = config.copy_and_resolve_references()
+    config.agent.encoder_goal_head = 16
+    acfg = networks.agent_config(config.agent)
+    settings = ep.PretrainSettings(**{**LOCALISE.__dict__, "steps": 5})
+    params, _ = ep.pretrain_localiser(acfg, rgb, z_g, target, settings, progress=False)
+    assert set(params["params"]) == {"encoder"} and "goal_head_out" in params["params"]["encoder"]
+    path = str(tmp_path / "head.npz")
+    ep.save_encoder(path, params, ep.encoder_meta(acfg))
+    config.encoder_init = path
+    ex = experiment.build(config, cache_dir=str(tmp_path))
+    runner = training.initial_runner(ppo.make_train(config, ex.env, ex.clip_fn), config, jax.random.key(0),
+                                     experiment.frozen_params(ex, config))
+    obs = networks.dummy_obs(acfg, 4, rgb.shape[1:3], z_g.shape[1], ex.clip.embed_dim)
+    obs.update(rgb=jnp.asarray(rgb[None, :4], jnp.float32), goal=jnp.asarray(z_g[None, :4]))
+    _, sown = networks.NavAgent(acfg).apply(runner.learner.params, obs, networks.NavAgent(acfg).initial_carry(4),
+                                            mutable=["intermediates"])
+    z_o = sown["intermediates"]["z_o"][0]
+    assert z_o.shape == (4, config.agent.embed_dim + 3)
+    p_hat = ep.LocaliserNet(acfg, 0).apply(params, jnp.asarray(rgb[:4], jnp.float32), jnp.asarray(z_g[:4]))
+    np.testing.assert_allclose(z_o[:, -3:], p_hat, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="objective 'place' needs agent.encoder_goal_head = 0"):
+        ep.pretrain(acfg, rgb, rgb, SETTINGS, progress=False)
+    with pytest.raises(ValueError, match="agent.encoder_goal_head = 16: must be >= 0, and 0 unless encoder_film"):
+        networks.agent_config({**config.agent, "encoder_film": False})
