@@ -19,8 +19,8 @@ the agent's does, and a head (Linear, ReLU, Linear) regresses where that goal vi
 the agent's frame: p = (rho, cos phi, sin phi) (`envs.nav_env.pointgoal`), with the auxiliary
 goal-position loss E[|p_hat - p|^2] (`ppo.pointgoal_loss`). Goal views are rendered as the
 goal-view store renders them (its size and pitches, GOAL_VIEW_HFOV_DEG) at random yaws where an
-agent fits; `views_per_goal` agent views stand within `radius_m` of
-each (distance uniform in [0, radius_m], so near views are dense). z_O then carries "the goal is
+agent fits; `views_per_goal` agent views stand within `radius_m` of each (distance uniform in
+[0, radius_m], so near views are dense). z_O then carries "the goal is
 there, about this far", a cue that the frozen VLM's embeddings alone give only at the goal
 view's own pose (docs/LEARNING.md). The head is dropped after pretraining, unless it is the
 encoder's own (agent.encoder_goal_head > 0): then the agent reads its guess p_hat beside z_O.
@@ -56,7 +56,7 @@ from psljax.augment import augment
 from psljax.clip import l2_normalize
 
 # NetworkConfig fields that fix the encoder's params; a file made for others is refused. Files
-# written before encoder_film was one of them were made without it (its default).
+# written before encoder_film and encoder_goal_head were among them hold neither (their defaults).
 ENCODER_FIELDS = ("encoder", "encoder_width", "encoder_groups", "encoder_size", "embed_dim", "encoder_pool",
                   "encoder_film", "encoder_goal_head")
 OBJECTIVES = ("place", "localise")
@@ -131,9 +131,9 @@ def sample_goal_views(scenes, num: int, rng: np.random.Generator, settings: Pret
     """`num` (agent view, goal view) samples for the 'localise' objective (host NumPy): scene
     (num,); the goal view's xy_g (num, 2) m, yaw_g (num,) rad and pitch_g (num,) rad (one of
     goal_pitches_deg, the store's; where an agent fits; shared by runs of views_per_goal rows); the
-    agent view's xy (num, 2), yaw (num,) and pitch
-    (num,) rad, within radius_m of xy_g where an agent fits (after 64 draws, the goal's own
-    place); pointgoal (num, 3), the goal view's place in the agent's frame."""
+    agent view's xy (num, 2), yaw (num,) and pitch (num,) rad, within radius_m of xy_g where an
+    agent fits (after 64 draws, the goal's own place); pointgoal (num, 3), the goal view's place
+    in the agent's frame."""
     from envs.nav_env import pointgoal
     goals = -(-num // settings.views_per_goal)
     g_scene, g_xy = free_start_poses(scenes, goals, rng, agent)
@@ -158,8 +158,8 @@ def sample_goal_views(scenes, num: int, rng: np.random.Generator, settings: Pret
     pitch = np.radians(agent.tilt_deg) * rng.choice(PITCH_CHOICES, num, p=PITCH_PROBS)
     f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
     return {"scene": scene.astype(np.int32), "xy_g": f32(xy_g), "yaw_g": f32(yaw_g), "pitch_g": f32(pitch_g),
-            "xy": f32(xy), "yaw": f32(yaw),
-            "pitch": f32(pitch), "pointgoal": f32(pointgoal(f32(xy), f32(yaw), f32(xy_g)))}
+            "xy": f32(xy), "yaw": f32(yaw), "pitch": f32(pitch),
+            "pointgoal": f32(pointgoal(f32(xy), f32(yaw), f32(xy_g)))}
 
 
 @partial(jax.jit, static_argnames=("image_size", "hfov_deg", "camera_height"))
@@ -460,7 +460,8 @@ def _main(argv=None) -> None:
         def data(house_list, num, seed):
             scenes = scenes_of(house_list)
             poses = sample_pairs(scenes, num, np.random.default_rng(seed), settings, agent)
-            return render_pairs(scenes, poses, image_size=size, hfov_deg=cam.hfov_deg, camera_height=agent.camera_height)
+            return render_pairs(scenes, poses, image_size=size, hfov_deg=cam.hfov_deg,
+                                camera_height=agent.camera_height)
 
         rgb_a, rgb_b = data(seeds, settings.pairs, settings.seed)
         val_a, val_b = data(val_seeds, 4 * settings.batch, settings.seed + 1)
@@ -473,7 +474,8 @@ def _main(argv=None) -> None:
         params, losses = pretrain(agent_cfg, rgb_a, rgb_b, settings, augment_cfg=aug, progress=not args.no_progress)
         after = retrieval_accuracy(net, params, val_a, val_b, settings.batch)
         meta.update(val_retrieval_random_init=before, val_retrieval=after)
-        result = f"place retrieval on {args.val_houses} (top-1 of {settings.batch}): {before:.3f} at random init -> {after:.3f}"
+        result = (f"place retrieval on {args.val_houses} (top-1 of {settings.batch}): {before:.3f} at random init "
+                  f"-> {after:.3f}")
     else:
         check_localisable(agent_cfg, f"--config {config.name}")
         clip, goal_size, v = experiment.load_vlm(config), int(config.store.image_size), settings.views_per_goal
@@ -489,19 +491,22 @@ def _main(argv=None) -> None:
                                 image_size=goal_size, hfov_deg=GOAL_VIEW_HFOV_DEG, camera_height=agent.camera_height)
             return rgb, goal_embeddings(clip, goal)[np.arange(num) // v], q["pointgoal"]
 
-        train_d, val_d = data(seeds, settings.pairs, settings.seed), data(val_seeds, 32 * settings.batch, settings.seed + 1)
+        train_d = data(seeds, settings.pairs, settings.seed)
+        val_d = data(val_seeds, 32 * settings.batch, settings.seed + 1)
         print(f"rendered {settings.pairs} training and {32 * settings.batch} val samples ({size} px frames, "
               f"{goal_size} px goal views) in {time.time() - t0:.1f}s")
         constant = np.median(train_d[2], 0)
         net = LocaliserNet(agent_cfg, settings.proj_dim)
-        init = net.init(jax.random.key(settings.seed), jnp.asarray(val_d[0][:2], jnp.float32), jnp.asarray(val_d[1][:2]))
+        init = net.init(jax.random.key(settings.seed), jnp.asarray(val_d[0][:2], jnp.float32),
+                        jnp.asarray(val_d[1][:2]))
         before = localisation_errors(agent_cfg, init, *val_d, constant)
         t0 = time.time()
         params, losses = pretrain_localiser(agent_cfg, *train_d, settings, augment_cfg=aug,
                                             progress=not args.no_progress)
         after = localisation_errors(agent_cfg, params, *val_d, constant)
         meta.update(val_localisation_random_init=before, val_localisation=after, clip=clip.model_id)
-        result = (f"goal localisation on {args.val_houses}: MSE {before['mse']:.3f} at random init -> {after['mse']:.3f} "
+        result = (f"goal localisation on {args.val_houses}: MSE {before['mse']:.3f} at random init -> "
+                  f"{after['mse']:.3f} "
                   f"(constant guess {after['mse_constant']:.3f}); AUC within 1 m {after['auc_near']:.3f}")
     t_train = time.time() - t0
     k = max(1, len(losses) // 20)

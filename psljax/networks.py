@@ -275,7 +275,7 @@ class NetworkConfig:
     spm_out: int = 1024             # z_SP; paper ablation best of {256, 1024, 2048}
     spm_product: bool = False       # departure: SPM also reads z_S * z_G (a linear layer can then sum it to the cosine)
     encoder_film: bool = False      # departure: z_O = enc(rgb | z_G), FiLM on z_G after each ResNet stage
-    encoder_goal_head: int = 0      # departure: > 0 appends the encoder's goal-position guess to z_O (ObservationEncoder.goal_head)
+    encoder_goal_head: int = 0      # departure: > 0 appends a goal guess to z_O (ObservationEncoder.goal_head)
     pointgoal: str = "none"         # POINTGOALS
     goal_fusion: str = "late"       # GOAL_FUSIONS
     embed_norm: str = "raw"         # EMBED_NORMS: scale of z_S and z_G where the agent reads them
