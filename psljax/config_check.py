@@ -174,6 +174,10 @@ def validate(config, *, resumed: bool = False) -> None:
         check_encoder_file(config.encoder_init, agent)
     if config.init_from and not resumed:
         check_init_from(config)
+    if agent.encoder_goal_head and not (config.encoder_init or config.init_from or resumed):
+        raise ValueError(f"agent.encoder_goal_head = {agent.encoder_goal_head}: the head's guess means something only "
+                         "once trained; start from a file of `python -m psljax.encoder_pretrain --objective localise` "
+                         "(encoder_init) or a run that has one (init_from)")
     if config.encoder_frozen and agent.kind not in OBSERVATION_ENCODER_KINDS:
         raise ValueError(f"encoder_frozen = True: agent.kind = {agent.kind!r} has no learnable observation "
                          f"encoder to freeze (kinds {OBSERVATION_ENCODER_KINDS} have one)")

@@ -322,3 +322,6 @@ def test_an_encoder_goal_head_hands_the_agent_its_guess(localiser_file, tmp_path
         ep.pretrain(acfg, rgb, rgb, SETTINGS, progress=False)
     with pytest.raises(ValueError, match="agent.encoder_goal_head = 16: must be >= 0, and 0 unless encoder_film"):
         networks.agent_config({**config.agent, "encoder_film": False})
+    config.encoder_init = ""
+    with pytest.raises(ValueError, match="agent.encoder_goal_head = 16: the head's guess means something only once"):
+        config_check.validate(config)
