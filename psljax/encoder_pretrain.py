@@ -51,7 +51,7 @@ from envs.cli import cli
 from envs.config import GOAL_VIEW_HFOV_DEG, AgentConfig
 from envs.geodesic import footprint_boxes, rect_distance
 from envs.physics import free_start_poses, wrap_angle
-from psljax import networks
+from psljax import networks, results
 from psljax.augment import augment
 from psljax.clip import l2_normalize
 
@@ -327,17 +327,14 @@ def localisation_errors(agent_cfg: networks.NetworkConfig, params, rgb, z_g, tar
                         batch: int = 512) -> dict:
     """On held-out samples: MSE of LocaliserNet's p_hat and of the constant guess `constant` (3,),
     and the AUC with which -rho_hat tells samples within 1 m from the rest (0.5: no cue)."""
-    from scipy.stats import rankdata
     inner = params["params"]
     net = LocaliserNet(agent_cfg, inner["head_hidden"]["kernel"].shape[-1] if "head_hidden" in inner else 0)
     apply = jax.jit(net.apply)
     pred = np.concatenate([np.asarray(apply(params, jnp.asarray(rgb[i:i + batch], jnp.float32),
                                             jnp.asarray(z_g[i:i + batch]))) for i in range(0, len(rgb), batch)])
-    near = target[:, 0] < 1.0
-    ranks = rankdata(-pred[:, 0])
-    auc = (ranks[near].sum() - near.sum() * (near.sum() + 1) / 2) / max(near.sum() * (~near).sum(), 1)
     return {"mse": float(((pred - target) ** 2).sum(-1).mean()),
-            "mse_constant": float(((constant - target) ** 2).sum(-1).mean()), "auc_near": float(auc)}
+            "mse_constant": float(((constant - target) ** 2).sum(-1).mean()),
+            "auc_near": results.auc(-pred[:, 0], target[:, 0] < 1.0)}
 
 
 def check_encodable(agent_cfg: networks.NetworkConfig, where: str) -> None:

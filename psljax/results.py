@@ -44,6 +44,16 @@ def bootstrap_ci(values: np.ndarray, num_samples: int = 2000, seed: int = 0,
     return float(v.mean()), float(low), float(high)
 
 
+def auc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve: P(score of a positive row > score of a negative one), ties counted
+    half (the Mann-Whitney U over the pair count); score (N,), positive (N,) bool; 0.5 is no cue."""
+    from scipy.stats import mannwhitneyu
+    positive = np.asarray(positive, bool)
+    if positive.all() or not positive.any():
+        raise ValueError(f"auc: needs positive and negative rows, got {positive.sum()} of {positive.size} positive")
+    return float(mannwhitneyu(score[positive], score[~positive]).statistic / (positive.sum() * (~positive).sum()))
+
+
 def episode_key(ep: dict) -> tuple[str, str]:
     """An episode row's identity across reports: (episode id, scene id; '' in reports without it)."""
     return str(ep["episode_id"]), str(ep.get("scene_id", ""))

@@ -12,6 +12,9 @@ With --fit-houses, a localiser is also fitted on the agent's steps in those trai
 episodes each): a per-step MLP and a GRU over the episode, each reading (z_O, z_S, z_G, z_S * z_G,
 previous action) and regressing the goal position with the aux loss's MSE; their val MSE is
 printed beside the aux head's and the constant guess's.
+5. With agent.encoder_goal_head, its frame-wise guess p_hat of the goal position on the agent's own
+   steps, alone and gathered over the episode by dead reckoning (`integrated_guess`), against the
+   aux head's and a constant guess: xy MSE and the AUC of -rho for steps within 1 m.
 """
 import argparse
 import os
@@ -22,6 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 from envs.cli import cli  # noqa: E402
+from psljax import results  # noqa: E402
 
 NEAR_M = 1.0     # the ImageNav success distance
 
@@ -63,12 +67,6 @@ def rollout(run, prep, batch: int = 256) -> dict:
     return {k: np.concatenate([p[k] for p in parts], 1) for k in parts[0]}
 
 
-def auc(score, positive) -> float:
-    """P(score of a positive > score of a negative), ties half (Mann-Whitney)."""
-    from scipy.stats import mannwhitneyu
-    return float(mannwhitneyu(score[positive], score[~positive]).statistic / (positive.sum() * (~positive).sum()))
-
-
 def unit(z):
     return z / np.linalg.norm(z, axis=-1, keepdims=True)
 
@@ -88,6 +86,42 @@ def position_errors(pred, true) -> dict:
     return {"mse": float(((pred - true) ** 2).sum(-1).mean()), "rho_mae": float(np.abs(pred[:, 0] - rho).mean()),
             "bearing_median_deg": float(np.degrees(np.median(err))),
             "near_accuracy": float(((pred[:, 0] < NEAR_M) == (rho < NEAR_M)).mean())}
+
+
+def goal_xy(p) -> np.ndarray:
+    """(rho, cos phi, sin phi) rows (..., 3) as the goal's (x, y) (..., 2) in the agent's frame, m
+    (x ahead, y to the left); the (cos, sin) part is normalised first."""
+    n = np.maximum(np.hypot(p[..., 1], p[..., 2]), 1e-6)
+    return p[..., :1] * np.stack([p[..., 1] / n, p[..., 2] / n], -1)
+
+
+def dead_reckon(xy, action, agent) -> np.ndarray:
+    """The goal's (x, y) (E, 2) in the agent's frame after its actions (E,), as envs.physics moves an
+    agent that nothing blocks: MOVE_FORWARD takes it agent.forward_step ahead, TURN_LEFT/RIGHT turn
+    it by +-agent.turn_deg, so the goal moves back or rotates by the opposite angle."""
+    from envs.physics import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
+    x = xy[:, 0] - agent.forward_step * (action == MOVE_FORWARD)
+    th = np.radians(agent.turn_deg) * ((action == TURN_LEFT).astype(float) - (action == TURN_RIGHT))
+    c, s = np.cos(th), np.sin(th)
+    return np.stack([c * x + s * xy[:, 1], c * xy[:, 1] - s * x], -1)
+
+
+def integrated_guess(p_hat, prev_action, first, alpha: float, agent) -> np.ndarray:
+    """Frame-wise guesses p_hat (T, E, 3) gathered over each episode (T, E, 2 xy): b_t = (1 - alpha)
+    * M(a_{t-1}) b_{t-1} + alpha * g_t, with M `dead_reckon` and g_t = goal_xy(p_hat_t); b restarts at
+    g_t on an episode's first step."""
+    g = goal_xy(p_hat)
+    b = g.copy()
+    for t in range(1, len(g)):
+        fused = (1 - alpha) * dead_reckon(b[t - 1], prev_action[t], agent) + alpha * g[t]
+        b[t] = np.where(first[t][:, None], g[t], fused)
+    return b
+
+
+def guess_errors(xy, truth_xy, near) -> dict:
+    """xy MSE (m^2) of guesses (N, 2) and the AUC of -rho for the rows within NEAR_M (near, (N,))."""
+    return {"xy_mse": float(((xy - truth_xy) ** 2).sum(-1).mean()),
+            "auc_near": results.auc(-np.hypot(xy[:, 0], xy[:, 1]), near)}
 
 
 def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
@@ -132,8 +166,8 @@ def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
             z.append(np.asarray(embed(jnp.asarray(house[ep[sel]]), jnp.asarray(rows[sel, 1:3], jnp.float32),
                                       jnp.asarray(rows[sel, 3], jnp.float32)))[: len(rows) - i])
         cc = centred_cos(np.concatenate(z), goal[ep], ep)
-        print(f"  {size} px, {len(rows)} poses: AUC within {NEAR_M:g} m {auc(cc, near):.3f}; within {NEAR_M:g} m "
-              f"and heading within 45 deg of the goal view's {auc(cc, near & same_heading):.3f}")
+        print(f"  {size} px, {len(rows)} poses: AUC within {NEAR_M:g} m {results.auc(cc, near):.3f}; within {NEAR_M:g} m "
+              f"and heading within 45 deg of the goal view's {results.auc(cc, near & same_heading):.3f}")
 
 
 def localiser_features(d: dict) -> np.ndarray:
@@ -214,7 +248,18 @@ def main(argv=None):
     ep = np.broadcast_to(np.arange(v.shape[1]), v.shape)[v]
     cc = centred_cos(d["z_s"][v], d["goal"][v], ep)
     print(f"2. AUC of cos(z_S, z_G), centred per episode, for the agent's steps within {NEAR_M:g} m: "
-          f"{auc(cc, truth[:, 0] < NEAR_M):.3f} ({(truth[:, 0] < NEAR_M).mean():.1%} of its steps)")
+          f"{results.auc(cc, truth[:, 0] < NEAR_M):.3f} ({(truth[:, 0] < NEAR_M).mean():.1%} of its steps)")
+    if run.agent_cfg.encoder_goal_head:
+        print("5. the encoder's goal head on the agent's steps, xy error and AUC within 1 m:")
+        tv, near = goal_xy(truth), truth[:, 0] < NEAR_M
+        const_xy = np.broadcast_to(np.median(tv, 0), tv.shape)
+        rows = [("constant", const_xy), ("p_hat per frame", goal_xy(d["z_o"][..., -3:])[v])]
+        rows += [("aux head", goal_xy(d["aux"])[v])] if "aux" in d else []
+        rows += [(f"p_hat gathered, alpha {a:g}",
+                  integrated_guess(d["z_o"][..., -3:], d["prev_action"], d["first"], a, prep.settings.agent)[v])
+                 for a in (0.5, 0.2, 0.1)]
+        for name, xy in rows:
+            print(f"   {name}: {guess_errors(xy, tv, near)}")
     if args.poses:
         print("3. the same cue on uniform poses within 3 m of the goal views:")
         uniform_pose_cue(run, prep, args.poses, sorted({int(run.config.env.image_size), 64}))

@@ -287,7 +287,10 @@ def test_scan_and_climb_follows_its_script(agent):
 def test_goal_knowledge_records_the_evaluated_episodes(agent, data_dir):
     """scripts/goal_knowledge.py: its rollout takes evaluate's actions (same keys), so each episode's
     running steps equal evaluate's num_steps and its first pointgoal is the env's at the start; its
-    AUC is the pair count of a double loop, and its centring subtracts each episode's mean."""
+    centring subtracts each episode's mean (its AUC is psljax.results.auc, tested in test_results).
+    Dead reckoning from the recorded previous action carries each step's true goal position into the
+    next (always for turns and the tilt; for steps ahead, unless a wall stopped the agent), so true
+    guesses gathered at any alpha stay true."""
     script = load_script("goal_knowledge")
     prep = ev.prepare(agent, "imagenav", episodes_path=str(data_dir / "imagenav" / "val.json.gz"), max_steps=MAX_STEPS)
     d = script.rollout(agent, prep)
@@ -295,10 +298,19 @@ def test_goal_knowledge_records_the_evaluated_episodes(agent, data_dir):
     np.testing.assert_array_equal(d["valid"].sum(0), res.metrics["num_steps"])
     starts, _ = ev._start(ev.eval_env(prep.dataset, prep.settings), jnp.arange(4, dtype=jnp.int32), jax.random.key(0))
     np.testing.assert_allclose(d["pointgoal"][0], np.asarray(starts.obs["pointgoal"]), atol=1e-6)
+    truth, body = script.goal_xy(d["pointgoal"]), prep.settings.agent
+    moving = d["valid"][1:] & d["valid"][:-1] & ~d["first"][1:]
+    carried = np.stack([script.dead_reckon(truth[t - 1], d["prev_action"][t], body) for t in range(1, len(truth))])
+    exact = np.abs(carried - truth[1:]).max(-1) < 1e-4
+    forward = d["prev_action"][1:] == MOVE_FORWARD
+    assert moving.sum() >= 8 and exact[moving & ~forward].all() and exact[moving & forward].mean() > 0.5
+    for alpha in (1.0, 0.3):
+        gathered = script.integrated_guess(d["pointgoal"], d["prev_action"], d["first"], alpha, body)
+        ok = np.ones(truth.shape[1], bool)   # episodes whose steps so far all went as dead reckoning says
+        for t in range(1, len(truth)):
+            ok &= exact[t - 1] | ~moving[t - 1]
+            np.testing.assert_allclose(gathered[t][ok & d["valid"][t]], truth[t][ok & d["valid"][t]], atol=1e-4)
     rng = np.random.default_rng(0)
-    score, positive = rng.integers(0, 5, 40).astype(float), rng.random(40) < 0.4
-    pairs = [1.0 if a > b else 0.5 if a == b else 0.0 for a in score[positive] for b in score[~positive]]
-    assert script.auc(score, positive) == pytest.approx(np.mean(pairs))
     z, g, episode = rng.normal(size=(12, 5)), rng.normal(size=(12, 5)), np.repeat([0, 1, 2], 4)
     cos = np.array([z[i] @ g[i] / np.linalg.norm(z[i]) / np.linalg.norm(g[i]) for i in range(12)])
     want = np.concatenate([cos[episode == e] - cos[episode == e].mean() for e in range(3)])

@@ -203,3 +203,13 @@ def test_outcomes_split_every_episode_once(tmp_path):
     (other / "eval" / "imagenav-image.json").write_text(json.dumps({"episodes": eps, "max_steps": 32}))
     with pytest.raises(ValueError, match="max_steps = 32"):
         results.read_episodes([str(tmp_path), str(other)], "imagenav-image")
+
+
+def test_auc_matches_a_pair_count_and_refuses_one_class():
+    """results.auc against a double loop over (positive, negative) pairs, ties counted half."""
+    rng = np.random.default_rng(0)
+    score, positive = rng.integers(0, 5, 40).astype(float), rng.random(40) < 0.4
+    pairs = [1.0 if a > b else 0.5 if a == b else 0.0 for a in score[positive] for b in score[~positive]]
+    assert results.auc(score, positive) == pytest.approx(np.mean(pairs))
+    with pytest.raises(ValueError, match="positive and negative"):
+        results.auc(score, np.ones(40, bool))
