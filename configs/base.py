@@ -40,6 +40,7 @@ def base_config() -> ConfigDict:
         embed_norm="raw",                  # raw (paper) | rms (departure): networks.EMBED_NORMS
         goal_cosine=False,                 # departure: the core also reads cos(z_S, z_G)
         pointgoal="none",                  # none | oracle (diagnostic) | aux (departure): networks.POINTGOALS
+        pointgoal_near=False,              # departure: with aux, a "goal within reach" head (BCE) beside it
         goal_fusion="late",                # late (paper) | early (departure: the encoder reads rgb ⊕ goal image)
         spm_hidden=(1024,), spm_out=1024,  # SPM output 1024: best of {256, 1024, 2048} (paper ablation)
         action_embed=32, core="lstm", core_hidden=512, core_layers=2,

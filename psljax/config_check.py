@@ -78,6 +78,7 @@ SCHEMA: dict[str, Rule] = {
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
     "agent.dtype": TEXT, "agent.encoder_pool": TEXT, "agent.spm_product": BOOL,
     "agent.encoder_film": BOOL, "agent.goal_cosine": BOOL, "agent.encoder_goal_head": integer(0),
+    "agent.pointgoal_near": BOOL,
     "agent.pointgoal": TEXT, "agent.embed_norm": TEXT, "agent.goal_fusion": TEXT,  # their values: networks.NetworkConfig
     "clip.name": Rule("a non-empty string", lambda v: isinstance(v, str) and v != ""),
     "clip.pretrained": Rule("a string or None", lambda v: v is None or isinstance(v, str)),

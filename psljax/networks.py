@@ -148,6 +148,8 @@ ENCODER_POOLS = ("gap", "spatial")
 #           never a navigator;
 #   aux     a linear head on the core output predicts it, trained with ppo.aux_coef * MSE (a
 #           departure, after the auxiliary tasks of Ye et al. 2020); the policy never reads it.
+#           With agent.pointgoal_near, a second linear head's logit for rho < env.success_distance
+#           is trained with ppo.aux_coef * binary cross-entropy beside it (the STOP's question).
 POINTGOALS = ("none", "oracle", "aux")
 # How the goal meets the learnable encoder: "late" (the paper: only through z_G, after the encoder);
 # "early" (departure): the encoder also reads the goal image, stacked on the observation's channels;
@@ -277,6 +279,7 @@ class NetworkConfig:
     encoder_film: bool = False      # departure: z_O = enc(rgb | z_G), FiLM on z_G after each ResNet stage
     encoder_goal_head: int = 0      # departure: > 0 appends a goal guess to z_O (ObservationEncoder.goal_head)
     pointgoal: str = "none"         # POINTGOALS
+    pointgoal_near: bool = False    # departure: with pointgoal 'aux', a second head's logit for "goal within reach"
     goal_fusion: str = "late"       # GOAL_FUSIONS
     embed_norm: str = "raw"         # EMBED_NORMS: scale of z_S and z_G where the agent reads them
     goal_cosine: bool = False       # departure: the core also reads cos(z_S, z_G) (psl, semantic_only)
@@ -302,6 +305,8 @@ class NetworkConfig:
              "false for kind 'semantic_only' or 'layout_only' (no goal-conditioned encoder)"),
             ("encoder_goal_head", self.encoder_goal_head >= 0 and (not self.encoder_goal_head or self.encoder_film),
              ">= 0, and 0 unless encoder_film is true (the head guesses where the goal is from z_G)"),
+            ("pointgoal_near", not self.pointgoal_near or self.pointgoal == "aux",
+             "false unless pointgoal is 'aux' (it is a second auxiliary head)"),
             ("goal_cosine", not self.goal_cosine or self.kind in ("psl", "semantic_only"),
              "false for kind 'zson' or 'layout_only' (no z_S)"),
             ("encoder_width", self.encoder_width % self.encoder_groups == 0,
@@ -410,6 +415,8 @@ class NavAgent(nn.Module):
         value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="critic")(s)[..., 0]
         if c.pointgoal == "aux":
             self.sow("intermediates", "pointgoal", nn.Dense(3, name="pointgoal_head")(s))
+        if c.pointgoal_near:
+            self.sow("intermediates", "near", nn.Dense(1, name="near_head")(s)[..., 0])
         return carry, logits, value
 
     def initial_carry(self, batch: int):

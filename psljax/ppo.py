@@ -21,7 +21,8 @@ state at each sequence start taken from the rollout, re-run with the episode-sta
   B_t = V(s_t): NavEnv keeps no terminal observation, so a truncated step's own value stands in
   A_t = delta_t + gamma * lambda * (1 - done_t) * A_{t+1},   R_t = A_t + V(s_t)
   L = -E[min(rho A, clip(rho, 1 +- eps) A)] + c_v * 0.5 E[max((V - R)^2, (V_clip - R)^2)] - c_e H
-    (+ c_aux * `pointgoal_loss` with agent.pointgoal = 'aux', + c_bc * `expert_loss` with ppo.bc_coef > 0)
+    (+ c_aux * `pointgoal_loss` with agent.pointgoal = 'aux', + c_aux * `near_loss` with
+     agent.pointgoal_near, + c_bc * `expert_loss` with ppo.bc_coef > 0)
 with rho = pi/pi_old and V_clip = V_old + clip(V - V_old, +-eps). Advantages are not normalised
 (ZSON). Adam(lr, eps) with L2 weight decay added to the clipped gradient (torch Adam semantics).
 
@@ -98,6 +99,13 @@ def pointgoal_loss(predicted, pointgoal):
     """Auxiliary goal-position loss (agent.pointgoal = 'aux'): E[sum_k (pred_k - pointgoal_k)^2]
     over (rho m, cos phi, sin phi); predicted, pointgoal (..., 3)."""
     return jnp.mean(jnp.sum((predicted - pointgoal) ** 2, axis=-1))
+
+
+def near_loss(logit, pointgoal, success_distance: float):
+    """Auxiliary "goal within reach" loss (agent.pointgoal_near): the binary cross-entropy of
+    sigmoid(logit) (...,) against 1[rho < success_distance], rho = pointgoal[..., 0] (m)."""
+    near = (pointgoal[..., 0] < success_distance).astype(jnp.float32)
+    return jnp.mean(optax.sigmoid_binary_cross_entropy(logit, near))
 
 
 def expert_loss(logits, expert):
@@ -273,6 +281,7 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
     num_devices = mesh.devices.size
     check_config(config, num_devices)
     p = config.ppo
+    success_distance = float(config.env.success_distance)   # near_loss's reach (m)
     n = p.num_envs
     num_shards = num_shards or num_devices
     if n % num_shards or (n // num_shards) % p.num_minibatches:
@@ -360,6 +369,9 @@ def make_train(config, env, clip_fn: Callable | None = None, mesh: Mesh | None =
         if acfg.pointgoal == "aux":
             aux["pointgoal_loss"] = pointgoal_loss(sown["intermediates"]["pointgoal"][0], x["pointgoal"])
             loss = loss + p.aux_coef * aux["pointgoal_loss"]
+        if acfg.pointgoal_near:
+            aux["near_loss"] = near_loss(sown["intermediates"]["near"][0], x["pointgoal"], success_distance)
+            loss = loss + p.aux_coef * aux["near_loss"]
         if p.bc_coef > 0:
             aux["expert_loss"] = expert_loss(logits, mb.expert)
             loss = loss + p.bc_coef * aux["expert_loss"]

@@ -192,6 +192,8 @@ def test_pointgoal_oracle_reads_it_and_aux_only_predicts_it(pointgoal):
         assert "pointgoal" not in sown["intermediates"]
     with pytest.raises(ValueError, match="agent.pointgoal"):
         networks.NetworkConfig(pointgoal="gps")
+    with pytest.raises(ValueError, match="agent.pointgoal_near = True: must be false unless pointgoal is 'aux'"):
+        networks.NetworkConfig(pointgoal=pointgoal if pointgoal != "aux" else "none", pointgoal_near=True)
 
 
 def test_spm_and_core_shapes_follow_config():

@@ -221,7 +221,8 @@ def test_two_devices_give_the_single_device_update(tmp_path):
 
 def test_aux_and_expert_losses_add_to_the_ppo_loss():
     """agent.pointgoal = 'aux': the loss is PPO's plus ppo.aux_coef * mean_t,b sum_k (pred - pointgoal)^2
-    (a NumPy reference from the sown prediction), and that term trains the head; ppo.bc_coef adds
+    (a NumPy reference from the sown prediction), and that term trains the head; agent.pointgoal_near
+    adds aux_coef * the binary cross-entropy of the near head's logit against 1[rho < 1 m]; ppo.bc_coef adds
     bc_coef * mean_t,b -log softmax(logits)[expert action] (a NumPy log-sum-exp). A ZSON agent
     on one real house with random goal embeddings (no CLIP, no goal-view store to build)."""
     from configs.tiny import get_config
@@ -237,11 +238,11 @@ def test_aux_and_expert_losses_add_to_the_ppo_loss():
     env = NavEnv(build_houses(scenes), ImageNavSampler(space, random_goal_views(space, 2, d)),
                  camera=CameraConfig(height=size, width=size), expert_action=True)
     config = get_config()
-    config.agent.update(kind="zson", pointgoal="aux")
+    config.agent.update(kind="zson", pointgoal="aux", pointgoal_near=True)
     rng = np.random.default_rng(0)
     obs = {"rgb": jnp.asarray(rng.integers(0, 256, (t, n, size, size, 3)), jnp.uint8),
            "goal": jnp.asarray(rng.standard_normal((t, n, d)), jnp.float32),
-           "pointgoal": jnp.asarray(rng.standard_normal((t, n, 3)), jnp.float32),
+           "pointgoal": jnp.asarray(np.abs(rng.standard_normal((t, n, 3))) * [1.5, 1, 1], jnp.float32),
            "prev_action": jnp.asarray(rng.integers(0, 6, (t, n)), jnp.int32), "first": jnp.zeros((t, n), bool)}
     f = lambda *shape: jnp.asarray(rng.standard_normal(shape), jnp.float32)  # noqa: E731
     mb = ppo.Transition(obs, None, jnp.asarray(rng.integers(0, 6, (t, n)), jnp.int32), f(t, n) - 2.0, f(t, n),
@@ -265,5 +266,11 @@ def test_aux_and_expert_losses_add_to_the_ppo_loss():
     bc = -np.mean(np.take_along_axis(log_softmax, np.asarray(mb.expert)[..., None], -1))
     np.testing.assert_allclose(float(aux["pointgoal_loss"]), want, rtol=1e-5)
     np.testing.assert_allclose(float(aux["expert_loss"]), bc, rtol=1e-5)
-    np.testing.assert_allclose(float(loss), float(ppo_only) + 2.0 * want + 0.5 * bc, rtol=1e-4)
+    logit = np.asarray(sown["intermediates"]["near"][0], np.float64)
+    near = np.asarray(obs["pointgoal"])[..., 0] < config.env.success_distance
+    assert 0 < near.sum() < near.size
+    bce = -np.mean(np.where(near, np.log(1 / (1 + np.exp(-logit))), np.log(1 - 1 / (1 + np.exp(-logit)))))
+    np.testing.assert_allclose(float(aux["near_loss"]), bce, rtol=1e-5)
+    np.testing.assert_allclose(float(loss), float(ppo_only) + 2.0 * (want + bce) + 0.5 * bc, rtol=1e-4)
     assert np.abs(np.asarray(grads["params"]["pointgoal_head"]["kernel"])).max() > 0
+    assert np.abs(np.asarray(grads["params"]["near_head"]["kernel"])).max() > 0
