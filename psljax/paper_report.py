@@ -32,7 +32,7 @@ TABLE4_PAPER = {
     "spm": ("x", "-", "-", (19.5, 7.9), (13.0, 5.6), (33.7, 15.8)),
     "gvs": ("-", "x", "-", (14.8, 7.7), (11.8, 6.1), (30.4, 14.7)),
     "spm_gvs": ("x", "x", "-", (16.5, 6.5), (12.3, 5.7), (35.0, 18.1)),
-    "gvs_prr": ("-", "x", "x", None, None, None),     # quoted in the paper's text: 10.8 ZSIN-image SR
+    "gvs_prr": ("-", "x", "x", (10.8, None), None, None),  # the paper's text quotes its ZSIN-image SR alone
     "psl": ("x", "x", "x", (22.0, 10.7), (16.5, 7.5), (42.4, 19.2)),
 }
 # Table 5's rows: (the Table 4 row whose agent, goal mode, support bank: None the run's own, "instance"
@@ -106,7 +106,7 @@ def cell(runs: list[str], task_mode: str, metric: str) -> tuple[str, tuple | Non
 
 
 def _paper(v) -> str:
-    return "-" if v is None else f"{v[0]:.1f} / {v[1]:.1f}"
+    return "-" if v is None else " / ".join("-" if x is None else f"{x:.1f}" for x in v)
 
 
 def table4(rows: dict[str, list[str]]) -> str:
@@ -278,6 +278,10 @@ def claims(rows: dict[str, list[str]], table5_runs: list[str], size_banks: list[
     lines += [compare(f"GVS and PRR add to SPM on {label} (SR)", row("psl", task), row("spm", task))
               for task, label in TABLE4_TASKS]
     lines.append(compare("PRR adds to SPM+GVS (ZSIN-image SR)", row("psl", image), row("spm_gvs", image)))
+    lines.append(compare("GVS and PRR without SPM fall below ZSON on ZSIN-image (SR; the paper's text: 12.7 against "
+                         "10.8)", row("zson", image), row("gvs_prr", image)))
+    lines += [compare(f"SPM adds to GVS and PRR on {label} (SR)", row("psl", task), row("gvs_prr", task))
+              for task, label in TABLE4_TASKS]
     lines.append(compare("PSL beats ZSON on ObjectNav categories outside the GVS list (SR)",
                          row("psl", "objectnav", "-unseen"), row("zson", "objectnav", "-unseen")))
     lines += [compare(f"SEI lifts {label} goals over the raw text embedding (SR)", t5(f"{task}-sei"), t5(f"{task}-text"))

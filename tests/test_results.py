@@ -89,6 +89,7 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     assert any(x.startswith("| PSL | raw text embedding (no SEI) | - | - | not run |") for x in t5)
     t4 = paper_report.table4(paper_report.table4_runs(str(tmp_path)))
     assert t4.count("not run") == 5 * 6 + 4  # five rows with no runs, and psl without its 2 other tasks
+    assert "| gvs_prr | - | x | x | not run | not run | 10.8 / - | not run | not run | - |" in t4  # SR alone quoted
     shipped = tmp_path / "shipped"  # a run folder outside --runs, named for the zson row
     write_report(shipped, [ep("zson", 0, i, 0.0, "bed") for i in range(4)])
     rows4 = paper_report.table4_runs(str(tmp_path), [f"zson={shipped}"])
@@ -139,6 +140,8 @@ def test_paper_report_reads_each_row_in_its_methods_protocol(tmp_path):
     assert any(x.startswith("- SPM alone adds to ZSON on ObjectNav (SR): **inconclusive**: 50.0") for x in lines)
     assert any(x.startswith("- GVS and PRR add to SPM on ObjectNav (SR): **inconclusive**: 100.0") for x in lines)
     assert "- GVS and PRR add to SPM on ZSIN-image (SR): **not run**." in lines
+    assert "- GVS and PRR without SPM fall below ZSON on ZSIN-image (SR; the paper's text: 12.7 against 10.8): " \
+           "**not run**." in lines and "- SPM adds to GVS and PRR on ObjectNav (SR): **not run**." in lines
     with pytest.raises(ValueError, match="agent kinds"):
         paper_report.method_report([str(zson), str(psl)], "objectnav")
     report = psl / "eval" / "objectnav-sei.json"  # the same ids in other scenes: another dataset
