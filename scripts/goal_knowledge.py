@@ -3,7 +3,8 @@
   python scripts/goal_knowledge.py RUN [--episodes FILE] [--poses 24] [--fit-houses train:32:512]
 
 1. The agent's own goal-position head (agent.pointgoal = 'aux'): rolled out on the episodes, how
-   far its prediction of (rho, cos phi, sin phi) is from the truth, against the constant guess.
+   far its prediction of (rho, cos phi, sin phi) is from the truth, against the constant guess,
+   and the AUC of -rho_pred (and of agent.pointgoal_near's logit) for steps within 1 m.
 2. The frozen VLM's cue on the agent's own steps: the AUC with which cos(z_S, z_G), centred per
    episode, tells steps within 1 m of the goal from the others (0.5: no cue).
 3. The same cue on camera poses drawn uniformly within 3 m of each goal view (--poses per
@@ -32,7 +33,8 @@ NEAR_M = 1.0     # the ImageNav success distance
 
 def rollout(run, prep, batch: int = 256) -> dict:
     """Per-step records (T, E, ...) of the run's policy on prep's episodes: z_o, z_s, goal,
-    pointgoal, prev_action, first, valid (the episode still runs) and, with an aux head, aux."""
+    pointgoal, prev_action, first, valid (the episode still runs) and, with an aux head, aux (and
+    near, the logit of agent.pointgoal_near)."""
     import jax
     import jax.numpy as jnp
 
@@ -63,6 +65,8 @@ def rollout(run, prep, batch: int = 256) -> dict:
         if run.agent_cfg.pointgoal == "aux":
             _, sown = pol.agent.apply(run.params[0], pol.inputs(rec), pol.agent.initial_carry(b), mutable=["intermediates"])
             rec["aux"] = sown["intermediates"]["pointgoal"][0]
+            if run.agent_cfg.pointgoal_near:
+                rec["near"] = sown["intermediates"]["near"][0]
         parts.append({k: np.asarray(v)[:, :len(idx)] for k, v in rec.items()})
     return {k: np.concatenate([p[k] for p in parts], 1) for k in parts[0]}
 
@@ -79,13 +83,15 @@ def centred_cos(z, goal, episode):
 
 
 def position_errors(pred, true) -> dict:
-    """Errors of predicted (rho, cos phi, sin phi) rows (N, 3) against the true ones."""
+    """Errors of predicted (rho, cos phi, sin phi) rows (N, 3) against the true ones, and the AUC of
+    -rho_pred for the rows within NEAR_M (0.5 for a constant)."""
     from envs.physics import wrap_angle
     rho, phi = true[:, 0], np.arctan2(true[:, 2], true[:, 1])
     err = np.abs(wrap_angle(np.arctan2(pred[:, 2], pred[:, 1]) - phi))
     return {"mse": float(((pred - true) ** 2).sum(-1).mean()), "rho_mae": float(np.abs(pred[:, 0] - rho).mean()),
             "bearing_median_deg": float(np.degrees(np.median(err))),
-            "near_accuracy": float(((pred[:, 0] < NEAR_M) == (rho < NEAR_M)).mean())}
+            "near_accuracy": float(((pred[:, 0] < NEAR_M) == (rho < NEAR_M)).mean()),
+            "auc_near": results.auc(-pred[:, 0], rho < NEAR_M)}
 
 
 def goal_xy(p) -> np.ndarray:
@@ -245,6 +251,8 @@ def main(argv=None):
     print(f"1. constant guess: {position_errors(const, truth)}")
     if "aux" in d:
         print(f"   aux head:       {position_errors(d['aux'][v], truth)}")
+    if "near" in d:
+        print(f"   near head: AUC within {NEAR_M:g} m {results.auc(d['near'][v], truth[:, 0] < NEAR_M):.3f}")
     ep = np.broadcast_to(np.arange(v.shape[1]), v.shape)[v]
     cc = centred_cos(d["z_s"][v], d["goal"][v], ep)
     print(f"2. AUC of cos(z_S, z_G), centred per episode, for the agent's steps within {NEAR_M:g} m: "
