@@ -172,8 +172,9 @@ def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
             z.append(np.asarray(embed(jnp.asarray(house[ep[sel]]), jnp.asarray(rows[sel, 1:3], jnp.float32),
                                       jnp.asarray(rows[sel, 3], jnp.float32)))[: len(rows) - i])
         cc = centred_cos(np.concatenate(z), goal[ep], ep)
-        print(f"  {size} px, {len(rows)} poses: AUC within {NEAR_M:g} m {results.auc(cc, near):.3f}; within {NEAR_M:g} m "
-              f"and heading within 45 deg of the goal view's {results.auc(cc, near & same_heading):.3f}")
+        print(f"  {size} px, {len(rows)} poses: AUC within {NEAR_M:g} m {results.auc(cc, near):.3f}; "
+              f"within {NEAR_M:g} m and heading within 45 deg of the goal view's "
+              f"{results.auc(cc, near & same_heading):.3f}")
 
 
 def localiser_features(d: dict) -> np.ndarray:
