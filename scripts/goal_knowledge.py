@@ -8,7 +8,8 @@
 2. The frozen VLM's cue on the agent's own steps: the AUC with which cos(z_S, z_G), centred per
    episode, tells steps within 1 m of the goal from the others (0.5: no cue).
 3. The same cue on camera poses drawn uniformly within 3 m of each goal view (--poses per
-   episode), at the run's frame size and at 64 px, with the heading condition beside it.
+   episode), at the run's frame size and at 64 px, with the heading condition beside it; with
+   agent.encoder_goal_head, also its guess's AUC on those poses through the agent's camera.
 With --fit-houses, a localiser is also fitted on the agent's steps in those training houses (4
 episodes each): a per-step MLP and a GRU over the episode, each reading (z_O, z_S, z_G, z_S * z_G,
 previous action) and regressing the goal position with the aux loss's MSE; their val MSE is
@@ -130,8 +131,45 @@ def guess_errors(xy, truth_xy, near) -> dict:
             "auc_near": results.auc(-np.hypot(xy[:, 0], xy[:, 1]), near)}
 
 
-def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
-    """Probe 3 (module docstring): prints the AUCs per frame size."""
+def frame_guess(run, prep, ep, xy, yaw, batch: int = 256) -> np.ndarray:
+    """The encoder goal head's guess p_hat (N, 3) (agent.encoder_goal_head) on the frames of the
+    agent's camera (prep.settings.camera, the run's frame size, pitch 0) at poses xy (N, 2) m, yaw
+    (N,) rad, each read with the goal embedding of its episode ep (N,): one policy step from a
+    fresh carry, the way `rollout` reads z_o."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import render
+    from envs.scene import stack_scenes
+    from psljax import policy
+    from psljax.clip import encode_image
+    pol = policy.make_policy(run.agent_cfg, lambda p, rgb: encode_image(run.clip, p, rgb), store_z_o=True)
+    packed = jax.tree.map(jnp.asarray, stack_scenes(prep.scenes))
+    cam, house = prep.settings.camera, np.asarray(prep.dataset.source.episodes.house)
+    goal = np.asarray(prep.dataset.source.goal)
+    height = prep.settings.agent.camera_height
+
+    @jax.jit
+    def guess(params, idx, xy, yaw, goal):
+        pos = jnp.concatenate([xy, jnp.full(xy.shape[:1] + (1,), height)], -1)
+        rgb, depth = render.render_batch(packed, idx, pos, yaw, jnp.zeros_like(yaw), height=cam.height,
+                                         width=cam.width, hfov_deg=cam.hfov_deg, max_depth=cam.max_depth)
+        obs = {"rgb": render.to_uint8(rgb), "depth": depth[..., None], "goal": goal,
+               "pointgoal": jnp.zeros(xy.shape[:1] + (3,))}
+        _, _, ex = pol.act(params, obs, pol.init_carry(len(idx)), jax.random.key(0))
+        return ex["obs"]["z_o"][:, -3:]
+    out = []
+    for i in range(0, len(ep), batch):
+        sel = np.minimum(np.arange(i, i + batch), len(ep) - 1)
+        out.append(np.asarray(guess(run.params, jnp.asarray(house[ep[sel]]), jnp.asarray(xy[sel], jnp.float32),
+                                    jnp.asarray(yaw[sel], jnp.float32), jnp.asarray(goal[ep[sel]])))[: len(ep) - i])
+    return np.concatenate(out)
+
+
+def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0, first_guess=None) -> None:
+    """Probe 3 (module docstring): prints the AUCs per frame size. With agent.encoder_goal_head, also
+    the AUC of the head's -rho_hat on the same poses through the agent's own camera (`frame_guess`),
+    checked first against first_guess (E, 3), the rollout's p_hat at each episode's start."""
     import jax
     import jax.numpy as jnp
 
@@ -175,6 +213,14 @@ def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0) -> None:
         print(f"  {size} px, {len(rows)} poses: AUC within {NEAR_M:g} m {results.auc(cc, near):.3f}; "
               f"within {NEAR_M:g} m and heading within 45 deg of the goal view's "
               f"{results.auc(cc, near & same_heading):.3f}")
+    if run.agent_cfg.encoder_goal_head:
+        starts = np.arange(len(goal))
+        at_start = frame_guess(run, prep, starts, np.asarray(ev.start_xy), np.asarray(ev.start_yaw))
+        np.testing.assert_allclose(at_start, first_guess, atol=1e-3)   # the rollout's own reading of its frames
+        p_hat = frame_guess(run, prep, ep, rows[:, 1:3], rows[:, 3])
+        print(f"  the encoder's goal head, agent camera: AUC within {NEAR_M:g} m of -rho_hat "
+              f"{results.auc(-p_hat[:, 0], near):.3f}; with the heading condition "
+              f"{results.auc(-p_hat[:, 0], near & same_heading):.3f}")
 
 
 def localiser_features(d: dict) -> np.ndarray:
@@ -271,7 +317,8 @@ def main(argv=None):
             print(f"   {name}: {guess_errors(xy, tv, near)}")
     if args.poses:
         print("3. the same cue on uniform poses within 3 m of the goal views:")
-        uniform_pose_cue(run, prep, args.poses, sorted({int(run.config.env.image_size), 64}))
+        uniform_pose_cue(run, prep, args.poses, sorted({int(run.config.env.image_size), 64}),
+                         first_guess=d["z_o"][0, :, -3:])
     if args.fit_houses:
         seeds = parse_houses(args.fit_houses)
         path = os.path.join(args.run, "eval", "datasets", "imagenav", f"fit-{args.fit_houses.replace(':', '_')}.json.gz")
