@@ -131,6 +131,13 @@ def guess_errors(xy, truth_xy, near) -> dict:
             "auc_near": results.auc(-np.hypot(xy[:, 0], xy[:, 1]), near)}
 
 
+def in_batches(f, n: int, batch: int) -> np.ndarray:
+    """f(sel) over rows 0..n-1 in fixed batches of `batch` indices (the last padded with row n-1, so
+    a jitted f compiles once), concatenated along the first axis without the padding."""
+    out = [np.asarray(f(np.minimum(np.arange(i, i + batch), n - 1)))[: n - i] for i in range(0, n, batch)]
+    return np.concatenate(out)
+
+
 def frame_guess(run, prep, ep, xy, yaw, batch: int = 256) -> np.ndarray:
     """The encoder goal head's guess p_hat (N, 3) (agent.encoder_goal_head) on the frames of the
     agent's camera (prep.settings.camera, the run's frame size, pitch 0) at poses xy (N, 2) m, yaw
@@ -158,12 +165,9 @@ def frame_guess(run, prep, ep, xy, yaw, batch: int = 256) -> np.ndarray:
                "pointgoal": jnp.zeros(xy.shape[:1] + (3,))}
         _, _, ex = pol.act(params, obs, pol.init_carry(len(idx)), jax.random.key(0))
         return ex["obs"]["z_o"][:, -3:]
-    out = []
-    for i in range(0, len(ep), batch):
-        sel = np.minimum(np.arange(i, i + batch), len(ep) - 1)
-        out.append(np.asarray(guess(run.params, jnp.asarray(house[ep[sel]]), jnp.asarray(xy[sel], jnp.float32),
-                                    jnp.asarray(yaw[sel], jnp.float32), jnp.asarray(goal[ep[sel]])))[: len(ep) - i])
-    return np.concatenate(out)
+    return in_batches(lambda sel: guess(run.params, jnp.asarray(house[ep[sel]]), jnp.asarray(xy[sel], jnp.float32),
+                                        jnp.asarray(yaw[sel], jnp.float32), jnp.asarray(goal[ep[sel]])),
+                      len(ep), batch)
 
 
 def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0, first_guess=None) -> None:
@@ -204,12 +208,9 @@ def uniform_pose_cue(run, prep, per_episode: int, sizes, seed: int = 0, first_gu
             rgb, _ = render.render_batch(packed, idx, pos, yaw, jnp.zeros_like(yaw), height=size, width=size,
                                          hfov_deg=hfov)
             return encode_image(run.clip, run.clip.params["image"], rgb)
-        z = []
-        for i in range(0, len(rows), 512):
-            sel = np.minimum(np.arange(i, i + 512), len(rows) - 1)
-            z.append(np.asarray(embed(jnp.asarray(house[ep[sel]]), jnp.asarray(rows[sel, 1:3], jnp.float32),
-                                      jnp.asarray(rows[sel, 3], jnp.float32)))[: len(rows) - i])
-        cc = centred_cos(np.concatenate(z), goal[ep], ep)
+        z = in_batches(lambda sel: embed(jnp.asarray(house[ep[sel]]), jnp.asarray(rows[sel, 1:3], jnp.float32),
+                                         jnp.asarray(rows[sel, 3], jnp.float32)), len(rows), 512)
+        cc = centred_cos(z, goal[ep], ep)
         print(f"  {size} px, {len(rows)} poses: AUC within {NEAR_M:g} m {results.auc(cc, near):.3f}; "
               f"within {NEAR_M:g} m and heading within 45 deg of the goal view's "
               f"{results.auc(cc, near & same_heading):.3f}")
