@@ -69,8 +69,9 @@ def base_config() -> ConfigDict:
         goal_store="",                     # .npz from `python -m psljax.goal_store build`; "" builds one
         # Curriculum (a departure; off in ZSON and PSL): episodes come from the first
         # curriculum_houses houses of env.houses (0: all) and the first curriculum_goals pool goals
-        # of each (0: all) until curriculum_steps env steps, then from all.
-        curriculum_houses=0, curriculum_goals=0, curriculum_steps=0,
+        # of each (0: all), with starts at most curriculum_max_geodesic m from the goal (0: up to
+        # max_geodesic), until curriculum_steps env steps, then from all.
+        curriculum_houses=0, curriculum_goals=0, curriculum_max_geodesic=0.0, curriculum_steps=0,
     ))
     c.store = ConfigDict(dict(
         gvs=True,                          # entropy-minimised goal view selection (paper Eq. 1)

@@ -49,6 +49,7 @@ HFOV 90 (ZSON's goal camera; a second render every step) or, from a dataset, its
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from typing import Any
 
@@ -389,13 +390,20 @@ class NavEnv(brax.envs.base.Env):
         env.render_options = dict(options)
         return env
 
-    def with_open_houses(self, num_open: int, open_goals: int = 0) -> "NavEnv":
+    def with_curriculum_stage(self, num_open: int, open_goals: int = 0, max_geodesic: float = 0.0) -> "NavEnv":
         """A copy whose training sampler draws episodes from houses 0..num_open-1 only (0: every
-        house), and from each house's pool goals 0..open_goals-1 only (0: every goal): a stage of
-        a curriculum. Raises ValueError outside [0, S] or [0, G]."""
+        house), from each house's pool goals 0..open_goals-1 only (0: every goal), and with starts
+        at most max_geodesic m from the goal (0: the task's max_geodesic): a stage of a
+        curriculum. Raises ValueError outside [0, S], [0, G] or (task.min_geodesic, task.max_geodesic]."""
         source = self.source.replace(num_open=int(num_open), open_goals=int(open_goals))
         source.check(self.houses.num_houses)
-        return self.replace(source=source)
+        task = self.task
+        if max_geodesic:
+            if not task.min_geodesic < max_geodesic <= task.max_geodesic:
+                raise ValueError(f"curriculum max_geodesic = {max_geodesic}: must be in (task.min_geodesic, "
+                                 f"task.max_geodesic] = ({task.min_geodesic}, {task.max_geodesic}] m (0: the task's)")
+            task = dataclasses.replace(task, max_geodesic=float(max_geodesic))
+        return self.replace(source=source, task=task)
 
     def replace(self, **changes) -> "NavEnv":
         """A copy with some attributes changed (e.g. `auto_reset=False`), sharing the arrays."""

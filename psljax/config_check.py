@@ -91,6 +91,7 @@ SCHEMA: dict[str, Rule] = {
     "env.max_steps": POSITIVE, "env.image_size": POSITIVE, "env.hfov_deg": number(0, 180, lo_open=True, hi_open=True),
     "env.min_geodesic": number(0), "env.max_geodesic": number(0, lo_open=True), "env.goal_rgb": BOOL,
     "env.goal_store": TEXT, "env.curriculum_houses": integer(0), "env.curriculum_goals": integer(0),
+    "env.curriculum_max_geodesic": number(0),
     "env.curriculum_steps": integer(0),
     "store.gvs": BOOL, "store.pitches_deg": sequence(number(-90, 90), min_len=1), "store.num_yaws": POSITIVE,
     "store.num_keep": POSITIVE, "store.image_size": integer(8), "store.zson_views": BOOL,
@@ -166,6 +167,11 @@ def validate(config, *, resumed: bool = False) -> None:
         raise ValueError(f"env.curriculum_goals = {env.curriculum_goals}: must be below env.num_goals = "
                          f"{env.num_goals}, with env.curriculum_steps > 0 (it is {env.curriculum_steps}); "
                          f"0 opens every goal")
+    if env.curriculum_max_geodesic and not (env.min_geodesic < env.curriculum_max_geodesic < env.max_geodesic
+                                            and env.curriculum_steps > 0):
+        raise ValueError(f"env.curriculum_max_geodesic = {env.curriculum_max_geodesic}: must lie between "
+                         f"env.min_geodesic = {env.min_geodesic} and env.max_geodesic = {env.max_geodesic} m, with "
+                         f"env.curriculum_steps > 0 (it is {env.curriculum_steps}); 0 turns it off")
     if config.ppo.lr_decay_from and config.ppo.lr_decay != "linear":
         raise ValueError(f"ppo.lr_decay_from = {config.ppo.lr_decay_from}: a linear decay's start, so it needs "
                          f"ppo.lr_decay = 'linear' (it is {config.ppo.lr_decay!r}); 0 turns it off")
@@ -210,7 +216,7 @@ def check_init_from(config) -> None:
 # made before it did. A run's config.json (or checkpoint meta) that lacks one reads as having it.
 ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "init_from": "", "ppo.bc_coef": 0.0,
               "ppo.lr_decay": "constant", "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
-              "env.curriculum_goals": 0, "ppo.lr_decay_from": 0,
+              "env.curriculum_goals": 0, "ppo.lr_decay_from": 0, "env.curriculum_max_geodesic": 0.0,
               "env.success_distance": 1.0, "store.zson_views": False}
 
 

@@ -49,8 +49,9 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
 
     t0 = time.time()
     ex = experiment.build(config, cache_dir)
-    # the trainer of one curriculum stage ((open houses, open goals a house); 0: all), compiled separately
-    stage_trainer = lambda stage: ppo.make_train(config, ex.env.with_open_houses(*stage), ex.clip_fn)  # noqa: E731
+    # the trainer of one curriculum stage ((open houses, open goals a house, max start distance); 0: all),
+    # compiled separately
+    stage_trainer = lambda stage: ppo.make_train(config, ex.env.with_curriculum_stage(*stage), ex.clip_fn)  # noqa: E731
     steps_per_update = int(config.ppo.num_envs) * int(config.ppo.rollout_len)  # as ppo.make_train's
     stage = curriculum_stage(config, (step if resume else 0) * steps_per_update)
     trainer = stage_trainer(stage)
@@ -105,7 +106,8 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
                 trainer = stage_trainer(stage)
                 compiled = trainer.update_chunk.lower(runner, frozen).compile()
                 print(f"curriculum: episodes from {stage[0] or len(ex.house_seeds)} houses and "
-                      f"{stage[1] or int(config.env.num_goals)} goals a house from {done} env steps on "
+                      f"{stage[1] or int(config.env.num_goals)} goals a house, starts up to "
+                      f"{stage[2] or float(config.env.max_geodesic):g} m from the goal, from {done} env steps on "
                       f"(compile {time.time() - t:.1f}s)", flush=True)
             t = time.time()
             runner, metrics = compiled(runner, frozen)  # donates the old runner
@@ -141,13 +143,15 @@ def train(config: ConfigDict, run_dir: str, resume: bool = False, cache_dir: str
     return runner, last
 
 
-def curriculum_stage(config: ConfigDict, env_steps: int) -> tuple[int, int]:
-    """The curriculum's stage after `env_steps`, (open houses, open goals a house): episodes come
-    from the first env.curriculum_houses houses and their first env.curriculum_goals pool goals
-    before env.curriculum_steps, then from all ((0, 0); a 0 key opens all of its kind throughout)."""
+def curriculum_stage(config: ConfigDict, env_steps: int) -> tuple[int, int, float]:
+    """The curriculum's stage after `env_steps`, (open houses, open goals a house, max start
+    distance in m): episodes come from the first env.curriculum_houses houses and their first
+    env.curriculum_goals pool goals, with starts at most env.curriculum_max_geodesic m from the goal,
+    before env.curriculum_steps, then from all ((0, 0, 0.0); a 0 key opens all of its kind throughout)."""
     if env_steps >= int(config.env.curriculum_steps):
-        return 0, 0
-    return int(config.env.curriculum_houses), int(config.env.curriculum_goals)
+        return 0, 0, 0.0
+    return (int(config.env.curriculum_houses), int(config.env.curriculum_goals),
+            float(config.env.curriculum_max_geodesic))
 
 
 def initial_runner(trainer, config: ConfigDict, key, frozen):

@@ -112,6 +112,7 @@ TRAIN_OVERRIDES = [
     ("env.curriculum_houses=1", "env.curriculum_houses = 1: must be below the 1 houses of env.houses = 'train:1'"),
     ("env.curriculum_goals=8 env.curriculum_steps=512", "env.curriculum_goals = 8: must be below env.num_goals = 8"),
     ("env.curriculum_goals=4", "env.curriculum_goals = 4: must be below env.num_goals = 8, with env.curriculum_steps > 0"),
+    ("env.curriculum_max_geodesic=2", "env.curriculum_max_geodesic = 2.0: must lie between env.min_geodesic"),
     ("ppo.lr_decay_from=512", "ppo.lr_decay_from = 512: a linear decay's start, so it needs ppo.lr_decay = 'linear'"),
     ("env.max_geodesic=0.5", "env.max_geodesic = 0.5: must be > env.min_geodesic"),
     ("store.num_keep=1000", "store.num_keep = 1000"),

@@ -271,32 +271,51 @@ def test_bad_inputs_name_the_field(world):
 
 
 def test_house_curriculum_draws_from_the_open_houses_only(world):
-    """`with_open_houses(k)` (a curriculum stage) samples houses 0..k-1 only; 0 opens both."""
+    """`with_curriculum_stage(k)` (a curriculum stage) samples houses 0..k-1 only; 0 opens both."""
     env = world["env"]
     keys = jax.random.split(jax.random.key(3), 256)
-    houses = {k: np.asarray(jax.jit(jax.vmap(lambda key, e=env.with_open_houses(k): e.source.sample(key, TASK).house))(keys))
+    houses = {k: np.asarray(jax.jit(jax.vmap(lambda key, e=env.with_curriculum_stage(k): e.source.sample(key, TASK).house))(keys))
               for k in (1, 0)}
     assert set(houses[1].tolist()) == {0}
     assert set(houses[0].tolist()) == {0, 1}
-    assert env.source.num_open == 0 and env.with_open_houses(1).houses is env.houses  # a copy; arrays shared
+    assert env.source.num_open == 0 and env.with_curriculum_stage(1).houses is env.houses  # a copy; arrays shared
     with pytest.raises(ValueError, match="num_open = 3"):
-        env.with_open_houses(3)
+        env.with_curriculum_stage(3)
 
 
 def test_goal_curriculum_draws_from_the_open_goals_only(world):
-    """`with_open_houses(0, g)` samples each house's pool goals 0..g-1 only, every start still in
+    """`with_curriculum_stage(0, g)` samples each house's pool goals 0..g-1 only, every start still in
     the task's geodesic range; 0 opens every goal; g above the pool raises."""
     env = world["env"]
     num_goals = env.source.space.num_goals
     keys = jax.random.split(jax.random.key(4), 512)
     draw = lambda e: jax.jit(jax.vmap(lambda key: e.source.sample(key, TASK)))(keys)  # noqa: E731
-    few, every = draw(env.with_open_houses(0, 2)), draw(env.with_open_houses(0, 0))
+    few, every = draw(env.with_curriculum_stage(0, 2)), draw(env.with_curriculum_stage(0, 0))
     assert set(np.asarray(few.goal).tolist()) == {0, 1}
     assert set(np.asarray(every.goal).tolist()) == set(range(num_goals))
     d = np.asarray(jax.vmap(env.source.distance)(few.house, few.goal, few.xy))
     assert np.all((d >= TASK.min_geodesic - 1e-3) & (d <= TASK.max_geodesic + 1e-3))
     with pytest.raises(ValueError, match=f"open_goals = {num_goals + 1}"):
-        env.with_open_houses(0, num_goals + 1)
+        env.with_curriculum_stage(0, num_goals + 1)
+
+
+def test_distance_curriculum_draws_near_starts_only(world):
+    """`with_curriculum_stage(0, 0, r)` draws starts within [task.min_geodesic, r] m of their goal
+    (the geodesic, as `source.distance` measures it), from every house; r outside
+    (min_geodesic, max_geodesic] raises."""
+    env = world["env"].replace(task=TASK)
+    r = TASK.min_geodesic + 0.5
+    keys = jax.random.split(jax.random.key(5), 512)
+    near = jax.jit(jax.vmap(lambda key, e=env.with_curriculum_stage(0, 0, r): e.source.sample(key, e.task)))(keys)
+    d = np.asarray(jax.vmap(env.source.distance)(near.house, near.goal, near.xy))
+    inside = (d >= TASK.min_geodesic - 0.05) & (d <= r + 0.05)   # one 5 cm cell: lookup between cell centres
+    # a start whose 64 tries all miss the narrow band is the try nearest to it (sample_imagenav_episode)
+    assert inside.mean() >= 0.99 and d.max() < r + 0.25 and d.max() > TASK.min_geodesic + 0.25
+    assert set(np.asarray(near.house).tolist()) == {0, 1}
+    assert env.with_curriculum_stage(0, 0, r).task.max_geodesic == r and env.task.max_geodesic == TASK.max_geodesic
+    for bad in (TASK.min_geodesic, TASK.max_geodesic + 1.0):
+        with pytest.raises(ValueError, match="curriculum max_geodesic"):
+            env.with_curriculum_stage(0, 0, bad)
 
 
 def test_goal_rgb_flag_and_brax_wrapper_shapes(world):

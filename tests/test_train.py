@@ -235,22 +235,25 @@ def test_bad_inputs_fail_before_compiling(tmp_path, cache_dir, override, error, 
 
 
 def test_curriculum_opens_every_house_and_goal_at_its_step(tmp_path, cache_dir, capsys):
-    """env.curriculum_houses = 1 of 2 houses and env.curriculum_goals = 2 of 8 goals until 2
-    updates' env steps: the stage is a function of the env steps (so a resumed run picks it up),
-    and training switches program once, on time."""
+    """env.curriculum_houses = 1 of 2 houses, env.curriculum_goals = 2 of 8 goals and starts within
+    env.curriculum_max_geodesic = 2 m until 2 updates' env steps: the stage is a function of the
+    env steps (so a resumed run picks it up), and training switches program once, on time."""
     config = get_config()
     per_update = config.ppo.num_envs * config.ppo.rollout_len
     config.env.houses, config.total_steps = "train:2", 4 * per_update
     config.env.curriculum_houses, config.env.curriculum_goals, config.env.curriculum_steps = 1, 2, 2 * per_update
     config.ppo.updates_per_chunk = 1
-    assert [training.curriculum_stage(config, k * per_update) for k in range(4)] == [(1, 2), (1, 2), (0, 0), (0, 0)]
+    config.env.curriculum_max_geodesic = 2.0
+    assert [training.curriculum_stage(config, k * per_update) for k in range(4)] == [(1, 2, 2.0), (1, 2, 2.0),
+                                                                                    (0, 0, 0.0), (0, 0, 0.0)]
     _, last = training.train(config, str(tmp_path / "run"), cache_dir=cache_dir, progress=False)
     out = capsys.readouterr().out
     assert out.count("curriculum: ") == 1
-    assert f"episodes from 2 houses and {config.env.num_goals} goals a house from {2 * per_update} env steps on" in out
+    assert (f"episodes from 2 houses and {config.env.num_goals} goals a house, starts up to "
+            f"{config.env.max_geodesic:g} m from the goal, from {2 * per_update} env steps on") in out
     assert last["env_steps"] == 4 * per_update
     config.env.curriculum_houses = 0
-    assert training.curriculum_stage(config, 0) == (0, 2)
+    assert training.curriculum_stage(config, 0) == (0, 2, 2.0)
 
 
 def test_nonfinite_loss_names_the_update():
