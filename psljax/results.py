@@ -133,6 +133,28 @@ def outcome_table(data: dict) -> str:
     return "\n".join(lines)
 
 
+def distance_table(data: dict, width: float = 0.5, metrics: Sequence[str] = ("success", "spl")) -> str:
+    """Markdown: mean (95 % CI) of `metrics` (percent) over the episodes whose start distance
+    (geodesic, m) lies in each bin [lo, lo + width), from the nearest start down; needs reports
+    with start distances."""
+    if "start_distance" not in data:
+        raise ValueError("distance_table: the eval reports hold no start distances (re-run eval.py)")
+    if not width > 0:
+        raise ValueError(f"distance_table: width = {width}: must be > 0 m")
+    start = data["start_distance"][0]  # the same episodes in every row
+    first = np.floor(start.min() / width) * width
+    lines = ["| start distance (m) | episodes | " + " | ".join(f"{m} % (95 % CI)" for m in metrics) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in metrics) + " |"]
+    for k in range(int((start.max() - first) // width) + 1):
+        lo = first + k * width
+        mask = (start >= lo) & (start < lo + width)
+        if not mask.any():
+            continue
+        cells = [("%.1f (%.1f-%.1f)" % bootstrap_ci(data[m][:, mask])) for m in metrics]
+        lines.append(f"| {lo:.2f}-{lo + width:.2f} | {int(mask.sum())} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def table(data: dict, metrics: Sequence[str] = ("success", "spl"), per_category: bool = True) -> str:
     """Markdown: overall and per-category mean (95 % CI) of `metrics` (percent)."""
     lines = ["| rows | episodes | " + " | ".join(f"{m} % (95 % CI)" for m in metrics) + " |",
@@ -160,9 +182,13 @@ def main(argv=None):
     p.add_argument("--method", default=None, help="row of the eval files (default: the run's agent)")
     p.add_argument("--outcomes", action="store_true", help="also how the episodes end: success, near miss, "
                                                             "wrong STOP, time-out")
+    p.add_argument("--by-distance", type=float, default=0.0, metavar="M",
+                   help="also success and SPL by start distance, in bins M m wide")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     data = read_episodes(args.runs, args.task, args.method)
     out = table(data) + ("\n\n" + outcome_table(data) if args.outcomes else "")
+    if args.by_distance:
+        out += "\n\n" + distance_table(data, args.by_distance)
     print(out)
     return out
 

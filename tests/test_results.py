@@ -208,6 +208,28 @@ def test_outcomes_split_every_episode_once(tmp_path):
         results.read_episodes([str(tmp_path), str(other)], "imagenav-image")
 
 
+def test_distance_table_bins_episodes_by_start_distance(tmp_path):
+    """Success by start distance: each bin's episode count and mean equal a plain loop's."""
+    rng = np.random.default_rng(4)
+    starts = rng.uniform(1, 3, 40)
+    eps = [{"method": "psl", "seed": s, "episode_id": str(i), "category": None, "success": float(rng.random() < 0.4),
+            "spl": 0.0, "soft_spl": 0.0, "distance_to_goal": 1.0, "num_steps": 10.0, "start_distance": float(starts[i])}
+           for s in (0, 1) for i in range(40)]
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "imagenav-image.json").write_text(json.dumps({"episodes": eps}))
+    out = results.main([str(tmp_path), "--task", "imagenav-image", "--by-distance", "0.5"])
+    for lo in (1.0, 1.5, 2.0, 2.5):
+        inside = [e for e in eps if lo <= e["start_distance"] < lo + 0.5]
+        mean = 100 * sum(e["success"] for e in inside) / len(inside)
+        assert f"| {lo:.2f}-{lo + 0.5:.2f} | {len(inside) // 2} | {mean:.1f} (" in out
+    data = results.read_episodes([str(tmp_path)], "imagenav-image")
+    with pytest.raises(ValueError, match="width"):
+        results.distance_table(data, 0.0)
+    data.pop("start_distance")
+    with pytest.raises(ValueError, match="start distances"):
+        results.distance_table(data)
+
+
 def test_auc_matches_a_pair_count_and_refuses_one_class():
     """results.auc against a double loop over (positive, negative) pairs, ties counted half."""
     rng = np.random.default_rng(0)
