@@ -9,6 +9,7 @@ store (goal-view selection, paper Eq. 1), ppo, augment, support_bank, log.
 from ml_collections import ConfigDict, config_dict
 
 from envs.config import CameraConfig, TaskConfig
+from envs.physics import NUM_ACTIONS
 from psljax import goal_store, support_bank
 
 
@@ -43,6 +44,7 @@ def base_config() -> ConfigDict:
         pointgoal_near=False,              # departure: with aux, a "goal within reach" head (BCE) beside it
         goal_fusion="late",                # late (paper) | early (departure: the encoder reads rgb ⊕ goal image)
         spm_hidden=(1024,), spm_out=1024,  # SPM output 1024: best of {256, 1024, 2048} (paper ablation)
+        num_actions=NUM_ACTIONS,           # 6 (paper) | 4 (departure: no LOOK_UP / LOOK_DOWN)
         action_embed=32, core="lstm", core_hidden=512, core_layers=2,
         dtype="float32",
     ))

@@ -16,6 +16,7 @@ from typing import Any, Callable, NamedTuple
 
 from ml_collections import ConfigDict
 
+from envs.physics import NUM_ACTIONS
 from envs.rewards import ANGLE_REWARDS, REWARD_TYPES
 from envs.scene import house_seeds
 
@@ -74,7 +75,7 @@ SCHEMA: dict[str, Rule] = {
     "encoder_frozen": BOOL,
     "init_from": TEXT,  # a run folder: check_init_from
     **{f"agent.{k}": POSITIVE for k in ("encoder_width", "encoder_groups", "encoder_size", "embed_dim", "spm_out",
-                                        "action_embed", "core_hidden", "core_layers")},
+                                        "action_embed", "core_hidden", "core_layers", "num_actions")},
     "agent.spm_hidden": sequence(POSITIVE), "agent.kind": TEXT, "agent.encoder": TEXT, "agent.core": TEXT,
     "agent.dtype": TEXT, "agent.encoder_pool": TEXT, "agent.spm_product": BOOL,
     "agent.encoder_film": BOOL, "agent.goal_cosine": BOOL, "agent.encoder_goal_head": integer(0),
@@ -217,7 +218,8 @@ def check_init_from(config) -> None:
 ADDED_KEYS = {"agent.goal_fusion": "late", "encoder_init": "", "encoder_frozen": False, "init_from": "", "ppo.bc_coef": 0.0,
               "ppo.lr_decay": "constant", "env.failed_stop_reward": 0.0, "env.curriculum_houses": 0, "env.curriculum_steps": 0,
               "env.curriculum_goals": 0, "ppo.lr_decay_from": 0, "env.curriculum_max_geodesic": 0.0,
-              "env.success_distance": 1.0, "store.zson_views": False}
+              "env.success_distance": 1.0, "store.zson_views": False,
+              "agent.num_actions": NUM_ACTIONS}
 
 
 def with_added_keys(data: dict) -> tuple[dict, list[str]]:

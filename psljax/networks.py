@@ -283,6 +283,7 @@ class NetworkConfig:
     goal_fusion: str = "late"       # GOAL_FUSIONS
     embed_norm: str = "raw"         # EMBED_NORMS: scale of z_S and z_G where the agent reads them
     goal_cosine: bool = False       # departure: the core also reads cos(z_S, z_G) (psl, semantic_only)
+    num_actions: int = N_ACTIONS    # departure when 4: the first 4 env actions only (no LOOK_UP / LOOK_DOWN)
     action_embed: int = 32
     core: str = "lstm"
     core_hidden: int = 512
@@ -309,6 +310,8 @@ class NetworkConfig:
              "false unless pointgoal is 'aux' (it is a second auxiliary head)"),
             ("goal_cosine", not self.goal_cosine or self.kind in ("psl", "semantic_only"),
              "false for kind 'zson' or 'layout_only' (no z_S)"),
+            ("num_actions", self.num_actions in (4, N_ACTIONS),
+             f"4 (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT) or {N_ACTIONS} (and LOOK_UP, LOOK_DOWN)"),
             ("encoder_width", self.encoder_width % self.encoder_groups == 0,
              f"a multiple of encoder_groups={self.encoder_groups}"),
         ]
@@ -357,8 +360,9 @@ class NavAgent(nn.Module):
       pointgoal (T, B, 3) privileged goal position (agent.pointgoal 'oracle' reads it; 'aux' sows
         its prediction (T, B, 3) as intermediates['pointgoal'] when that collection is mutable)
       prev_action (T, B) int32, first (T, B) bool (obs_t starts an episode: state and prev action
-      are reset; the start token N_ACTIONS stands for "no previous action")
-    returns (carry, logits (T, B, N_ACTIONS) float32, value (T, B) float32).
+      are reset; the start token num_actions stands for "no previous action")
+    returns (carry, logits (T, B, num_actions) float32, value (T, B) float32); action a < num_actions
+    is the env's action a (envs.physics order), so num_actions 4 never tilts the camera.
     """
 
     cfg: NetworkConfig
@@ -405,13 +409,13 @@ class NavAgent(nn.Module):
             feats.append(jnp.sum(l2_normalize(z_s) * l2_normalize(goal), -1, keepdims=True))
         if c.pointgoal == "oracle":
             feats.append(flat(obs["pointgoal"]))
-        prev = jnp.where(first, N_ACTIONS, obs["prev_action"])
-        feats.append(nn.Embed(N_ACTIONS + 1, c.action_embed, name="prev_action")(flat(prev)))
+        prev = jnp.where(first, c.num_actions, obs["prev_action"])
+        feats.append(nn.Embed(c.num_actions + 1, c.action_embed, name="prev_action")(flat(prev)))
         x = jnp.concatenate([f.astype(jnp.float32) for f in feats], -1).reshape(t, b, -1)
         core = nn.scan(RecurrentStep, variable_broadcast="params", split_rngs={"params": False},
                        in_axes=0, out_axes=0)(c.core, c.core_hidden, name="core")
         carry, s = core(carry, (x, first))
-        logits = nn.Dense(N_ACTIONS, kernel_init=nn.initializers.orthogonal(0.01), name="actor")(s)
+        logits = nn.Dense(c.num_actions, kernel_init=nn.initializers.orthogonal(0.01), name="actor")(s)
         value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="critic")(s)[..., 0]
         if c.pointgoal == "aux":
             self.sow("intermediates", "pointgoal", nn.Dense(3, name="pointgoal_head")(s))

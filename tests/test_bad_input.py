@@ -124,6 +124,7 @@ TRAIN_OVERRIDES = [
     ("store.zson_views=true store.num_yaws=6", "store.num_yaws = 6 a multiple of 4"),
     ("agent.encoder_groups=0", "agent.encoder_groups = 0"),
     ("agent.core=rnn", "agent.core = 'rnn'"),
+    ("agent.num_actions=5", "agent.num_actions = 5"),
     ("clip.dtype=float64", "clip.dtype = 'float64'"),
     ("total_steps=0", "total_steps = 0"),
     ("name=a/b", "name = 'a/b'"),

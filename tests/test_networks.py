@@ -208,6 +208,23 @@ def test_spm_and_core_shapes_follow_config():
     chex.assert_shape(params["prev_action"]["embedding"], (networks.N_ACTIONS + 1, 8))
 
 
+def test_four_actions_drop_the_look_actions():
+    """agent.num_actions 4: logits over STOP, FORWARD, LEFT, RIGHT only (so a sampled action is
+    never LOOK_UP / LOOK_DOWN), start token 4; the six-action agent keeps the paper's set."""
+    for n in (4, networks.N_ACTIONS):
+        cfg = networks.NetworkConfig(kind="psl", num_actions=n, **SMALL)
+        agent = networks.NavAgent(cfg)
+        obs = make_obs(cfg, jax.random.key(5))
+        obs["prev_action"] = obs["prev_action"] % n
+        params = agent.init(jax.random.key(0), obs, agent.initial_carry(B))
+        _, logits, value = agent.apply(params, obs, agent.initial_carry(B))
+        chex.assert_shape(logits, (T, B, n))
+        chex.assert_shape(value, (T, B))
+        chex.assert_shape(params["params"]["prev_action"]["embedding"], (n + 1, 8))
+    with pytest.raises(ValueError, match="agent.num_actions = 5"):
+        networks.NetworkConfig(num_actions=5)
+
+
 @pytest.mark.parametrize("arch,dim", [("resnet9", 8 * 8), ("resnet18", 8 * 8), ("resnet50", 4 * 8 * 8)])
 def test_resnet_presets(arch, dim):
     net = networks.RESNETS[arch](width=8, groups=4)
