@@ -216,8 +216,8 @@ def test_four_actions_drop_the_look_actions():
         agent = networks.NavAgent(cfg)
         obs = make_obs(cfg, jax.random.key(5))
         obs["prev_action"] = obs["prev_action"] % n
-        params = agent.init(jax.random.key(0), obs, agent.initial_carry(B))
-        _, logits, value = agent.apply(params, obs, agent.initial_carry(B))
+        params = jax.eval_shape(agent.init, jax.random.key(0), obs, agent.initial_carry(B))
+        _, logits, value = jax.eval_shape(agent.apply, params, obs, agent.initial_carry(B))
         chex.assert_shape(logits, (T, B, n))
         chex.assert_shape(value, (T, B))
         chex.assert_shape(params["params"]["prev_action"]["embedding"], (n + 1, 8))
