@@ -18,6 +18,7 @@ import pytest
 import train
 from configs.tiny import get_config
 from conftest import damage_checkpoint
+from envs.physics import NUM_ACTIONS
 from psljax import checkpoint, config_check, experiment, training
 
 
@@ -77,9 +78,9 @@ def test_added_keys_fill_only_what_is_absent():
     start only."""
     from psljax import config_check
     filled, added = config_check.with_added_keys({"agent": {"kind": "psl"}, "encoder_init": "x.npz"})
-    assert filled == {"agent": {"kind": "psl", "goal_fusion": "late"}, "encoder_init": "x.npz", "encoder_frozen": False,
-                      "init_from": ""}
-    assert added == ["agent.goal_fusion", "encoder_frozen", "init_from"]
+    assert filled == {"agent": {"kind": "psl", "goal_fusion": "late", "num_actions": NUM_ACTIONS}, "encoder_init": "x.npz",
+                      "encoder_frozen": False, "init_from": ""}
+    assert added == ["agent.goal_fusion", "encoder_frozen", "init_from", "agent.num_actions"]
     assert config_check.with_added_keys({}) == ({"encoder_init": "", "encoder_frozen": False, "init_from": ""},
                                                ["encoder_init", "encoder_frozen", "init_from"])
     config = get_config()
