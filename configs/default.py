@@ -23,11 +23,19 @@ training seeds (95 % interval 25.7-31.3; seeds 29.7, 29.4, 26.4, 28.2, 28.5), +3
 over the same curriculum at a constant rate (25.2 %, the same seeds) and 21.8 % (19.4-24.4) for
 the earlier default (4 houses with 8 goal points each throughout, 245,760 steps); random policy
 2.9 %, forward-only 0 %; the target is 40 %. docs/LEARNING.md has the runs behind this.
+
+`--config=configs/default.py:gpu` is the same world and agent sized for one GPU: 64 envs and six
+times the steps (2,396,160, 1,170 updates), the first stage kept at the default's 300 updates
+(614,400 steps). On one H100 (four runs sharing the card, 168-174 s of training each) it reaches
+36.0 % (32.8-39.3) over 3 seeds, +7.5 (+4.2 to +10.9) over the CPU default's same seeds, and still
+misses 40 %; training success climbs to 50 % (docs/LEARNING.md, "The default's world with more
+compute").
 """
 from configs.base import base_config
 
 
-def get_config():
+def get_config(scale: str = ""):
+    """scale: "" (2 CPU cores) or "gpu" (64 envs, 6x the steps, the same 300 first-stage updates)."""
     c = base_config()
     c.name = "default"
     c.total_steps = 399_360                # 780 updates: about 10 minutes on 2 cores with the frozen encoder
@@ -43,4 +51,14 @@ def get_config():
                  updates_per_chunk=5, lr_decay="linear", lr_decay_from=c.env.curriculum_steps)  # decays from the switch
     c.support_bank.capacity = 10_000
     c.log.update(checkpoint_every=50_000, keep_checkpoints=2)
+    if scale == "gpu":
+        first_stage_updates = c.env.curriculum_steps // (c.ppo.num_envs * c.ppo.rollout_len)   # 300
+        c.name = "default-gpu"
+        c.ppo.num_envs = 64
+        c.total_steps = 6 * c.total_steps
+        c.env.curriculum_steps = first_stage_updates * c.ppo.num_envs * c.ppo.rollout_len
+        c.ppo.lr_decay_from = c.env.curriculum_steps
+        c.log.checkpoint_every = 500_000
+    elif scale:
+        raise ValueError(f"configs/default.py: unknown scale {scale!r} (known: 'gpu')")
     return c
