@@ -17,7 +17,7 @@ from psljax.clip.load import CLIPBundle, encode_image, encode_text, load_clip, t
 from psljax.vlm import data as vdata
 from psljax.vlm import model as vmodel
 from psljax.vlm import pretrain as vpretrain
-from psljax.vlm.report import zero_shot
+from psljax.vlm.report import modality_gap, zero_shot
 
 
 @pytest.fixture(scope="module")
@@ -164,3 +164,26 @@ def test_corrupt_or_mismatched_weights_are_clear_errors(tmp_path):
         vmodel.load_checkpoint(path)
     with pytest.raises(FileNotFoundError, match="not found"):
         load_clip("psljax/world-small", str(tmp_path / "missing.npz"))
+
+
+def test_modality_gap_matches_a_loop_over_pairs():
+    rng = np.random.default_rng(0)
+    labels = np.array(["bed", "chair", "bed", "sofa", "chair", "bed", "sofa"])
+    unit = lambda a: a / np.linalg.norm(a, axis=1, keepdims=True)  # noqa: E731
+    image, text = unit(rng.normal(size=(7, 5))), unit(rng.normal(size=(7, 5)))
+    same, other = [], []
+    for i in range(7):
+        for j in range(7):
+            if i != j:
+                (same if labels[i] == labels[j] else other).append(image[i] @ image[j])
+    got = modality_gap(image, text, labels)
+    np.testing.assert_allclose(got["gap"], np.linalg.norm(image.mean(0) - text.mean(0)), rtol=1e-12)
+    np.testing.assert_allclose(got["cos_paired"], np.mean([image[i] @ text[i] for i in range(7)]), rtol=1e-12)
+    np.testing.assert_allclose(got["cos_image_same"], np.mean(same), rtol=1e-12)
+    np.testing.assert_allclose(got["cos_image_other"], np.mean(other), rtol=1e-12)
+    twin = modality_gap(image, image, labels)      # text that is the image: no gap
+    assert twin["gap"] < 1e-12 and abs(twin["cos_paired"] - 1) < 1e-12
+    with pytest.raises(ValueError, match="labels"):
+        modality_gap(image, text, labels[:3])
+    with pytest.raises(ValueError, match="two labels"):
+        modality_gap(image, text, np.full(7, "bed"))

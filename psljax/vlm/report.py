@@ -1,13 +1,14 @@
 """Zero-shot figures of a VLM on held-out (test-split) houses.
 
-    python -m psljax.vlm.report --houses 40 --images 4000 [--model psljax/world-small] [--card]
+    python -m psljax.vlm.report [--houses 24 --images 1500] [--model psljax/world-small] [--card]
 
 Views come from psljax.vlm.data (object views only, labelled by the dominant object). Figures:
 top-1 accuracy of the category (among all envs.scene.OBJECT_CATEGORIES, prompt "a photo of a
 {category}"), the colour (among COLOR_NAMES, "a {color} object"; windows excluded, descriptions
 name them without colour) and the material (among MATERIALS, "a {material} object"), and
 image-to-text recall@1/5 over the distinct instance descriptions (intrinsic + extrinsic,
-envs.episodes.describe) of the views' houses, each view ranked against its own house's. The same
+envs.episodes.describe) of the views' houses, each view ranked against its own house's, and the
+modality gap between the views and their categories' ObjectNav prompts (`modality_gap`). The same
 figures for a random-weight model of the same config give the floor.
 """
 import argparse
@@ -20,6 +21,7 @@ import numpy as np
 
 from envs.scene import COLOR_NAMES, MATERIALS, OBJECT_CATEGORIES, house_seeds
 from psljax.clip.load import encode_image, encode_text, load_clip, tokenize
+from psljax.text_queries import object_prompt
 from psljax.vlm import data as vdata
 
 
@@ -51,6 +53,33 @@ def _top1(emb, names, truth, prompt, bundle) -> float:
     return float(np.mean(pred == truth))
 
 
+def modality_gap(image: np.ndarray, text: np.ndarray, labels: np.ndarray) -> dict:
+    """Where the text embeddings sit among the image embeddings (Liang et al. 2022, "Mind the Gap").
+
+    image, text: (N, D) L2-normalised, row i of `text` the embedding of row i's label prompt;
+    labels: (N,). Returns gap = ||mean_i x_i - mean_i t_i|| (the distance between the two
+    modalities' centres), cos_paired = mean_i x_i . t_i, and cos_image_same / cos_image_other =
+    mean x_i . x_j over the pairs i != j whose labels are equal / differ. A text embedding that
+    stands in for an image goal well has cos_paired near cos_image_same."""
+    image, text, labels = np.asarray(image, np.float64), np.asarray(text, np.float64), np.asarray(labels)
+    if image.shape != text.shape or image.ndim != 2 or labels.shape != image.shape[:1]:
+        raise ValueError(f"modality_gap: image {image.shape}, text {text.shape} and labels {labels.shape} "
+                         "must be (N, D), (N, D) and (N,)")
+    n = len(image)
+    total = np.sum(image.sum(0) ** 2) - np.sum(image * image)   # sum over i != j of x_i . x_j
+    same, same_pairs = 0.0, 0
+    for c in np.unique(labels):
+        x = image[labels == c]
+        same += np.sum(x.sum(0) ** 2) - np.sum(x * x)
+        same_pairs += len(x) * (len(x) - 1)
+    other_pairs = n * (n - 1) - same_pairs
+    if same_pairs == 0 or other_pairs == 0:
+        raise ValueError("modality_gap: needs two views of one label and views of two labels")
+    return {"gap": float(np.linalg.norm(image.mean(0) - text.mean(0))),
+            "cos_paired": float(np.mean(np.sum(image * text, axis=1))),
+            "cos_image_same": float(same / same_pairs), "cos_image_other": float((total - same) / other_pairs)}
+
+
 def zero_shot(bundle, ds: vdata.Dataset) -> dict:
     """The module docstring's figures (fractions in [0, 1]) over the object views of `ds`."""
     obj = ds.object_id >= 0
@@ -74,6 +103,9 @@ def zero_shot(bundle, ds: vdata.Dataset) -> dict:
     out["retrieval_r1"] = float(np.mean(ranks < 1))
     out["retrieval_r5"] = float(np.mean(ranks < 5))
     out["descriptions_per_house"] = float(np.mean([len(set(desc[house == h])) for h in np.unique(house)]))
+    names = sorted(set(cat))
+    prompts = _text(bundle, [object_prompt(c) for c in names])      # the ObjectNav goal: the bare name
+    out["modality_gap"] = modality_gap(emb, prompts[[names.index(c) for c in cat]], cat)
     return out
 
 
@@ -81,8 +113,8 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m psljax.vlm.report", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="psljax/world-small", help="a load_clip name")
     p.add_argument("--pretrained", default=None, help="load_clip's pretrained (default: the shipped weights)")
-    p.add_argument("--houses", type=int, default=40, help="test-split houses")
-    p.add_argument("--images", type=int, default=4000)
+    p.add_argument("--houses", type=int, default=24, help="test-split houses (about 50 object views each)")
+    p.add_argument("--images", type=int, default=1500)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--card", default=None, help="a card .json to record the figures in (key 'zero_shot')")
     return p.parse_args(argv)
