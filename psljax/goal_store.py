@@ -475,15 +475,34 @@ def pilot_shares(view_emb, class_emb) -> np.ndarray:
     return np.bincount(cls, minlength=np.shape(class_emb)[0]) / max(len(cls), 1)
 
 
-def pilot_shares_of_stores(stores: Sequence[GoalViewStore], clip) -> tuple[tuple[str, ...], list[np.ndarray]]:
-    """Fig. II: (classes: the stores' categories plus "wall", "room"; per store the share (K,) of
-    its goal views given to each class by zero-shot classification with `clip`'s text tower)."""
+def pilot_shares_by_pitch(view_emb, pitch, class_emb) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fig. II by camera pitch: view_emb (..., D) and pitch (...) radians of the same views, class_emb
+    (K, D) -> (the distinct pitches (P,) in degrees, the share (P,) of the views at each, and the
+    class shares (P, K) among the views at each, as `pilot_shares`)."""
+    deg = np.round(np.degrees(np.asarray(pitch, np.float64)), 3).reshape(-1)
+    view_emb = np.asarray(view_emb, np.float32).reshape(-1, np.shape(view_emb)[-1])
+    if len(deg) != len(view_emb):
+        raise ValueError(f"pilot_shares_by_pitch: {len(view_emb)} views but {len(deg)} pitches")
+    levels = np.unique(deg)
+    return (levels, np.array([np.mean(deg == p) for p in levels]),
+            np.stack([pilot_shares(view_emb[deg == p], class_emb) for p in levels]))
+
+
+def pilot_classes(stores: Sequence[GoalViewStore], clip) -> tuple[tuple[str, ...], np.ndarray]:
+    """Fig. II's classes, the stores' categories plus "wall", "room", and their text embeddings
+    (K, D) by `clip`'s text tower through the stores' prompt template."""
     for store in stores:
         if store.settings.clip_id != clip.model_id:
             raise ValueError(f"a store was made with CLIP model {store.settings.clip_id!r}, "
                              f"but {clip.model_id!r} is loaded")
     classes = tuple(stores[0].settings.categories) + PILOT_EXTRA_CLASSES
-    class_emb = object_text_query(clip_text_encoder(clip), classes, stores[0].settings.template)
+    return classes, object_text_query(clip_text_encoder(clip), classes, stores[0].settings.template)
+
+
+def pilot_shares_of_stores(stores: Sequence[GoalViewStore], clip) -> tuple[tuple[str, ...], list[np.ndarray]]:
+    """Fig. II: (classes, `pilot_classes`; per store the share (K,) of its goal views given to each
+    class by zero-shot classification with `clip`'s text tower)."""
+    classes, class_emb = pilot_classes(stores, clip)
     return classes, [pilot_shares(store.embeddings, class_emb) for store in stores]
 
 

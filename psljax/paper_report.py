@@ -318,6 +318,12 @@ def fig2(gvs_store: str, no_gvs_store: str, clip, png: str | None = None) -> tup
     views = [int(np.prod(s.embeddings.shape[:-1])) for s in stores]
     lines = [f"| class | without GVS ({views[0]} views), % | with GVS ({views[1]} views), % |", "| --- | --- | --- |"]
     lines += [f"| {c} | {a:.1f} | {b:.1f} |" for c, a, b in zip(classes, *shares)]
+    _, class_emb = gs.pilot_classes(stores, clip)
+    pitches, at, by = gs.pilot_shares_by_pitch(stores[1].embeddings, stores[1].pitch, class_emb)
+    lines += ["", "With GVS, by the pitch of the kept view (negative: the camera looks down), %:", "",
+              "| pitch | share of the views | " + " | ".join(classes) + " |", "| --- " * (len(classes) + 2) + "|"]
+    lines += [f"| {p:+.0f} deg | {100 * a:.1f} | " + " | ".join(f"{100 * x:.1f}" for x in row) + " |"
+              for p, a, row in zip(pitches, at, by)]
     ambiguous = [float(f[-len(gs.PILOT_EXTRA_CLASSES):].sum()) for f in fractions]  # 'wall' + 'room'
     claim = verdict_share("GVS moves goal views away from 'wall' and 'room'", ambiguous, views)
     if png:

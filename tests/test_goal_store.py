@@ -331,9 +331,38 @@ def test_cli_build_and_report(tiny_clip, tmp_path, capsys):
         gs._main(["report", "--clip", "tiny-test", "--pretrained", "", str(tmp_path / "gvs.npz"),
                   str(tmp_path / "zson.npz")])
         table = capsys.readouterr().out.splitlines()
+        from psljax import paper_report
+        fig, _ = paper_report.fig2(str(tmp_path / "gvs.npz"), str(tmp_path / "zson.npz"), tiny_clip[1])
     finally:
         CLIP_LOADERS.pop("tiny-test")
     assert "GVS (6 views)" in table[0] and "no GVS (8 views)" in table[0]
     rows = {line.split()[0]: [float(x.rstrip("%")) for x in line.split()[1:]] for line in table[1:]}
     assert list(rows) == [*gs.GOAL_CATEGORIES, "wall", "room"]
     np.testing.assert_allclose(np.sum(list(rows.values()), axis=0), 100.0, atol=0.5)
+    # Fig. II's by-pitch table of the GVS store: a row per kept pitch, its share of the store's views,
+    # and class shares that add up to 100 within the row and, weighted by the shares, to the GVS column.
+    by_pitch = [[float(c.split()[0]) for c in line.strip("|").split("|")] for line in fig.splitlines()
+                if line[:3] in ("| +", "| -") and line[3].isdigit()]
+    kept = sorted(set(np.round(np.degrees(gvs.pitch.ravel()))))
+    assert [r[0] for r in by_pitch] == kept
+    np.testing.assert_allclose(sum(r[1] for r in by_pitch), 100.0, atol=0.2)
+    np.testing.assert_allclose([sum(r[2:]) for r in by_pitch], 100.0, atol=0.5)
+    np.testing.assert_allclose(np.sum([np.multiply(r[1] / 100, r[2:]) for r in by_pitch], axis=0),
+                               [v[0] for v in rows.values()], atol=0.6)
+
+
+def test_pilot_shares_by_pitch_vs_numpy():
+    rng = np.random.default_rng(7)
+    views, classes = rng.normal(size=(4, 6, 16)), rng.normal(size=(5, 16))
+    pitch = np.radians(rng.choice([-30.0, 0.0, 30.0], size=(4, 6)))
+    unit = lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True)  # noqa: E731
+    winners = np.array([int(np.argmax([unit(v) @ unit(c) for c in classes])) for v in views.reshape(-1, 16)])
+    deg = np.degrees(pitch).reshape(-1)
+    levels, at, by = gs.pilot_shares_by_pitch(views, pitch, classes)
+    np.testing.assert_allclose(levels, sorted(set(np.round(deg, 3))))
+    for p, a, row in zip(levels, at, by):
+        mine = winners[np.isclose(deg, p)]
+        np.testing.assert_allclose(a, len(mine) / len(deg))
+        np.testing.assert_allclose(row, [np.mean(mine == k) for k in range(5)])
+    with pytest.raises(ValueError, match="pitches"):
+        gs.pilot_shares_by_pitch(views, pitch[:2], classes)
