@@ -30,12 +30,22 @@ times the steps (2,396,160, 1,170 updates), the first stage kept at the default'
 36.0 % (32.8-39.3) over 3 seeds, +7.5 (+4.2 to +10.9) over the CPU default's same seeds, and still
 misses 40 %; training success climbs to 50 % (docs/LEARNING.md, "The default's world with more
 compute").
+
+`--config=configs/default.py:zson` (or spm, gvs, spm_gvs, gvs_prr; `gpu-zson` at the GPU scale) is
+a row of the paper's Table 4 (`configs/ablations.py`) in this world: the 2-core scale of issue 12's
+ablations, trained in the default's budget with the default's curriculum.
 """
+from configs.ablations import ABLATIONS, apply_ablation
 from configs.base import base_config
 
 
-def get_config(scale: str = ""):
-    """scale: "" (2 CPU cores) or "gpu" (64 envs, 6x the steps, the same 300 first-stage updates)."""
+def get_config(arg: str = ""):
+    """arg: "[gpu][-ROW]": scale "" (2 CPU cores) or "gpu" (64 envs, 6x the steps, the same 300
+    first-stage updates), then an optional Table 4 row of configs/ablations.py (PSL when absent)."""
+    scale, row = ("gpu", arg[4:]) if arg == "gpu" or arg.startswith("gpu-") else ("", arg)
+    if row not in ABLATIONS:
+        raise ValueError(f"configs/default.py: unknown scale or Table 4 row {arg!r} (known: 'gpu', "
+                         f"{', '.join(repr(r) for r in ABLATIONS if r)}, and 'gpu-ROW')")
     c = base_config()
     c.name = "default"
     c.total_steps = 399_360                # 780 updates: about 10 minutes on 2 cores with the frozen encoder
@@ -59,6 +69,4 @@ def get_config(scale: str = ""):
         c.env.curriculum_steps = first_stage_updates * c.ppo.num_envs * c.ppo.rollout_len
         c.ppo.lr_decay_from = c.env.curriculum_steps
         c.log.checkpoint_every = 500_000
-    elif scale:
-        raise ValueError(f"configs/default.py: unknown scale {scale!r} (known: 'gpu')")
-    return c
+    return apply_ablation(c, row)

@@ -2,7 +2,7 @@
 in, and GVS selects from as many candidate views with PRR as without."""
 import pytest
 
-from configs import navigator, psl
+from configs import default, navigator, psl
 from configs.ablations import ABLATIONS
 from psljax import goal_store as gs
 from psljax.recipes import flat_keys
@@ -18,7 +18,7 @@ def flat(config):
     return out
 
 
-@pytest.mark.parametrize("recipe,candidates_kept", [(psl, (36, 10)), (navigator, (24, 4))])
+@pytest.mark.parametrize("recipe,candidates_kept", [(psl, (36, 10)), (navigator, (24, 4)), (default, (24, 4))])
 @pytest.mark.parametrize("row", sorted(ABLATIONS))
 def test_table4_row(row, recipe, candidates_kept):
     full, c = flat(recipe.get_config()), flat(recipe.get_config(row))

@@ -393,7 +393,8 @@ def test_semantic_expansion_of_an_empty_bank_is_refused():
 
 def test_every_recipe_passes_validation():
     from configs import default, psl, zson
-    for config in (get_config(), default.get_config(), default.get_config("gpu"), psl.get_config(),
+    for config in (get_config(), default.get_config(), default.get_config("gpu"), default.get_config("zson"),
+                   default.get_config("gpu-spm_gvs"), psl.get_config(),
                    psl.get_config("spm_gvs"), zson.get_config()):
         config_check.validate(config)
 
@@ -404,5 +405,7 @@ def test_the_default_gpu_scale_keeps_the_first_stage_and_refuses_unknown_scales(
     per_update = lambda c: c.ppo.num_envs * c.ppo.rollout_len
     assert gpu.env.curriculum_steps / per_update(gpu) == cpu.env.curriculum_steps / per_update(cpu) == 300
     assert gpu.total_steps == 2_396_160 and gpu.ppo.lr_decay_from == gpu.env.curriculum_steps == 614_400
-    with pytest.raises(ValueError, match="configs/default.py: unknown scale 'tpu'"):
+    with pytest.raises(ValueError, match="configs/default.py: unknown scale or Table 4 row 'tpu'"):
         default.get_config("tpu")
+    with pytest.raises(ValueError, match="unknown scale or Table 4 row 'gpu-nope'"):
+        default.get_config("gpu-nope")
