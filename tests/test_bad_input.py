@@ -399,7 +399,7 @@ def test_every_recipe_passes_validation():
         config_check.validate(config)
 
 
-def test_the_default_gpu_scale_keeps_the_first_stage_and_refuses_unknown_scales():
+def test_the_default_gpu_scale_keeps_the_first_stage_and_refuses_unknown_scales_and_rows():
     from configs import default
     cpu, gpu = default.get_config(), default.get_config("gpu")
     per_update = lambda c: c.ppo.num_envs * c.ppo.rollout_len
