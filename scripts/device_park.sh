@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The device tool copies the whole working tree plus the carried paths, 64 MiB in all. With the
 # navigator's goal-view store (17 MB), the slim wheels (17 MB) and a chained run folder (19 MB)
-# that leaves too little room for the committed evidence (docs/learning/runs) and the shipped
-# navigators (pretrained/<name>/ with checkpoints/, their eval reports included): 78 MB together,
+# that leaves too little room for the committed evidence (docs/learning/runs, docs/results/cpu) and
+# the shipped navigators (pretrained/<name>/ with checkpoints/, their eval reports included),
 # which no training command reads (pretrained/encoder-default, which configs/default.py reads,
 # stays). `park` moves those folders to .parked/ (ignored) before a run call; `unpark` puts them
 # back after it. git status shows them deleted while parked: never commit then. A local eval.py of
@@ -12,7 +12,7 @@
 set -eu
 cd "$(dirname "$0")/.."
 evidence() {  # evidence ROOT: the evidence folders under ROOT, as paths relative to it
-  (cd "$1" 2>/dev/null || exit 0; ls -d docs/learning/runs 2>/dev/null
+  (cd "$1" 2>/dev/null || exit 0; ls -d docs/learning/runs docs/results/cpu 2>/dev/null
    for d in pretrained/*/checkpoints; do [ ! -d "$d" ] || dirname "$d"; done) || true
 }
 case ${1:-} in
