@@ -6,7 +6,7 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 if [ -z "${WHEELS:-}" ]; then if [ -d .whl ]; then WHEELS=.whl; else WHEELS=.whl-slim; fi; fi
 stamp=$(ls "$WHEELS" | md5sum | cut -c1-16)
 if [ "$(cat /tmp/site/.wheels 2>/dev/null)" = "$stamp" ]; then
-  echo "wheels already installed in /tmp/site ($stamp)" >"$OUT/pip.log"
+  echo "wheels already installed in /tmp/site ($stamp)" >>"$OUT/pip.log"  # appended: a first install's log stays
 else
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$WHEELS"/*.whl >"$OUT/pip.log" 2>&1 || { cat "$OUT/pip.log"; exit 1; }
   echo "$stamp" >/tmp/site/.wheels
