@@ -8,7 +8,11 @@ disk are `envs.episodes`.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
+import multiprocessing
+import os
 from typing import Any, NamedTuple
 
 import flax.struct
@@ -132,8 +136,10 @@ def valid_fraction(pool: HouseGoals, min_geodesic: float, max_geodesic: float) -
     return float(((d >= min_geodesic) & (d <= max_geodesic)).mean())
 
 
-def stack_pools(pools: list[HouseGoals], task: TaskConfig = TaskConfig(), field_dtype=jnp.float16) -> EpisodeSpace:
-    """Pad and stack per-house goal pools into an EpisodeSpace (device arrays).
+def stack_pools(pools: list[HouseGoals], task: TaskConfig = TaskConfig(), field_dtype=jnp.float16,
+                device_fields: list[np.ndarray] | None = None) -> EpisodeSpace:
+    """Pad and stack per-house goal pools into an EpisodeSpace (device arrays). device_fields: each
+    pool's `geodesic.device_field` (G, H, W) when already computed (`house_goals`), else computed here.
 
     Raises ValueError naming the house seed when its grids use another cell, its goal count
     differs, or fewer than MIN_VALID_FRACTION of its (start, goal) pairs have a geodesic in
@@ -153,6 +159,8 @@ def stack_pools(pools: list[HouseGoals], task: TaskConfig = TaskConfig(), field_
     hm = max(p.grid.shape[0] for p in pools)
     wm = max(p.grid.shape[1] for p in pools)
     nm = max(len(p.nav_cells) for p in pools)
+    if device_fields is None:
+        device_fields = [geodesic.device_field(p.fields, cell, np.float32) for p in pools]
 
     def pad(a, shape, value):
         out = np.full(shape, value, a.dtype)
@@ -164,8 +172,7 @@ def stack_pools(pools: list[HouseGoals], task: TaskConfig = TaskConfig(), field_
         origin=jnp.asarray(np.stack([p.grid.origin for p in pools]).astype(np.float32)),
         goal_xy=jnp.asarray(np.stack([p.goal_xy for p in pools]).astype(np.float32)),
         goal_field=jnp.asarray(np.stack([
-            pad(geodesic.device_field(p.fields, cell, np.float32), (g, hm, wm), geodesic.UNREACHABLE)
-            for p in pools]).astype(field_dtype)),
+            pad(np.asarray(f, field_dtype), (g, hm, wm), geodesic.UNREACHABLE) for f in device_fields])),
         nav_cells=jnp.asarray(np.stack([pad(p.nav_cells.astype(np.int32), (nm, 2), 0) for p in pools])),
         num_nav=jnp.asarray(np.array([len(p.nav_cells) for p in pools], np.int32)),
         seed=jnp.asarray(np.array([p.seed for p in pools], np.int32)),
@@ -173,15 +180,40 @@ def stack_pools(pools: list[HouseGoals], task: TaskConfig = TaskConfig(), field_
     )
 
 
+# Spawning processes (each imports JAX) and sending the fields back cost seconds: on 2 cores, 128
+# houses took 9.1 s in 2 processes against 8.8 s in one, 512 houses 33.8 s against 41.7 s.
+PROCESS_MIN_HOUSES = 256   # fewer houses stay in this process
+HOUSES_PER_PROCESS = 32
+
+
+def house_goals(scene: Scene, num_goals: int, seed: int = 0, agent: AgentConfig = AgentConfig(),
+                cell: float = GRID_CELL, field_dtype=jnp.float16) -> tuple[HouseGoals, np.ndarray]:
+    """One house's occupancy grid and goal pool (rng seeded by (seed, house seed)), and the pool's
+    `geodesic.device_field` (G, H, W) in field_dtype: the host work of `build_episode_space`."""
+    grid = geodesic.occupancy_grid(scene, cell=cell, inflate=agent.radius + agent.clearance, agent_height=agent.height)
+    pool = goal_pool(scene, grid, num_goals, np.random.default_rng([seed, scene.seed]))
+    return pool, geodesic.device_field(pool.fields, cell, np.float32).astype(field_dtype)
+
+
 def build_episode_space(scenes: list[Scene], num_goals: int, seed: int = 0, task: TaskConfig = TaskConfig(),
                         agent: AgentConfig = AgentConfig(), cell: float = GRID_CELL,
-                        field_dtype=jnp.float16) -> EpisodeSpace:
-    """Occupancy grid + goal pool of every scene (rng seeded by (seed, house seed)), stacked."""
-    pools = []
-    for scene in scenes:
-        grid = geodesic.occupancy_grid(scene, cell=cell, inflate=agent.radius + agent.clearance, agent_height=agent.height)
-        pools.append(goal_pool(scene, grid, num_goals, np.random.default_rng([seed, scene.seed])))
-    return stack_pools(pools, task, field_dtype)
+                        field_dtype=jnp.float16, processes: int | None = 1) -> EpisodeSpace:
+    """`house_goals` of every scene, stacked. processes: host processes sharing the houses, 1 (this
+    process) by default; None gives one to every HOUSES_PER_PROCESS houses, at most one a CPU core,
+    from PROCESS_MIN_HOUSES houses on (fewer stay in this process).
+    They are spawned, so none inherits JAX's threads, and the calling script must keep its work
+    under `if __name__ == "__main__":` (train.py and eval.py do). A house's result is the same in
+    any process."""
+    if processes is None:
+        processes = min(os.cpu_count() or 1, len(scenes) // HOUSES_PER_PROCESS) if len(scenes) >= PROCESS_MIN_HOUSES else 1
+    one = functools.partial(house_goals, num_goals=num_goals, seed=seed, agent=agent, cell=cell,
+                            field_dtype=np.dtype(field_dtype))
+    if processes > 1:
+        with concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as ex:
+            results = list(ex.map(one, scenes, chunksize=max(1, len(scenes) // (4 * processes))))
+    else:
+        results = [one(scene) for scene in scenes]
+    return stack_pools([pool for pool, _ in results], task, field_dtype, [field for _, field in results])
 
 
 class ImageNavEpisode(NamedTuple):

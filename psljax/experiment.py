@@ -105,7 +105,7 @@ def world(config, cache_dir: str = ".cache", clip=None) -> tuple:
     clip = load_vlm(config) if clip is None else clip
     scenes = [make_house(config, s) for s in seeds]
     space = goal_pools.build_episode_space(scenes, int(config.env.num_goals), int(config.env.goal_seed),
-                                           task_config(config))
+                                           task_config(config), processes=None)  # hundreds of houses: shared by processes
     return clip, seeds, scenes, space, goal_store(config, clip, space, cache_dir)
 
 

@@ -146,6 +146,15 @@ def test_episode_space_pads_houses_to_common_shapes(space, grids):
     np.testing.assert_array_equal(np.asarray(space.seed), [7, 8])
 
 
+def test_episode_space_is_the_same_built_by_two_processes(houses, space):
+    # The houses shared by two spawned processes (as experiment.world shares its hundreds) give,
+    # array for array, the space this process built alone.
+    two = goal_pools.build_episode_space(houses, num_goals=4, seed=3, processes=2)
+    for name in ("free", "origin", "goal_xy", "goal_field", "nav_cells", "num_nav", "seed"):
+        np.testing.assert_array_equal(np.asarray(getattr(two, name)), np.asarray(getattr(space, name)), err_msg=name)
+    assert two.cell == space.cell
+
+
 @pytest.fixture(scope="module")
 def sampled(space):
     keys = jax.random.split(jax.random.key(0), 256)
