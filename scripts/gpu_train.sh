@@ -8,16 +8,19 @@
 # evaluate.default_episodes), and returns the reports as $OUT/eval.tar.
 # Usage: T=500 bash scripts/gpu_train.sh new NAME train.py-args...   # runs/NAME-<stamp>
 #        T=500 bash scripts/gpu_train.sh runs/NAME-<stamp> [--config.<key>=<value> ...]
+# Goal-view stores live in CACHE (default /tmp/cache, which a warm machine keeps between calls):
+# the carried .cache/*.npz are copied there, so a later call on the same machine need not carry them.
 set -u
 source "$(dirname "$0")/gpu_env.sh"
+CACHE=${CACHE:-/tmp/cache}; mkdir -p "$CACHE"; cp -n .cache/*.npz "$CACHE"/ 2>/dev/null; ls "$CACHE"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 if [ "$1" = new ]; then
   name=$2; shift 2
-  timeout -s INT -k 90 "${T:-500}" python3 train.py --workdir runs --name "$name" --no-progress "$@"
+  timeout -s INT -k 90 "${T:-500}" python3 train.py --workdir runs --name "$name" --no-progress --cache-dir "$CACHE" "$@"
   rc=$?; run=$(ls -d runs/"$name"-* | tail -1)
 else
   run=$1; shift
-  timeout -s INT -k 90 "${T:-500}" python3 train.py --resume "$run" --no-progress "$@"
+  timeout -s INT -k 90 "${T:-500}" python3 train.py --resume "$run" --no-progress --cache-dir "$CACHE" "$@"
   rc=$?
 fi
 echo "rc=$rc run=$run"; tail -3 "$run/metrics.csv"
