@@ -68,6 +68,12 @@ def evaluated(runs: list[str], task_mode: str) -> list[str]:
     return [r for r in runs if os.path.exists(os.path.join(r, "eval", f"{task_mode}.json"))]
 
 
+def _has_method(run: str, task_mode: str, method: str) -> bool:
+    """Whether <run>/eval/<task_mode>.json holds episodes of `method`."""
+    with open(os.path.join(run, "eval", f"{task_mode}.json")) as f:
+        return any(e["method"] == method for e in json.load(f)["episodes"])
+
+
 def method_report(runs: list[str], task: str, tag: str = "") -> str:
     """The report name '<task>-<goal mode><tag>' of `task` in the runs' own method's protocol: the
     goal mode eval.py gives their agent kind by default (`tasks.check_task`: the raw text embedding
@@ -187,7 +193,7 @@ def unseen(rows: dict[str, list[str]]) -> str:
     """Supp. Table IV in our world: ObjectNav of the 'psl' and 'zson' rows' runs, each in its
     method's protocol, on the 6 GVS categories and on the categories outside that list (`eval.py
     --episodes <python -m envs.episodes --categories unseen> --tag unseen`), with the random policy
-    on the same episodes, then the unseen rows per category."""
+    on the same episodes (from the runs evaluated with baselines), then the unseen rows per category."""
     lines = ["| agent | ObjectNav episodes | SR % | SPL % | random SR % | paper SR / SPL (MP3D) |",
              "|" + " --- |" * 6]
     tables = []
@@ -196,14 +202,11 @@ def unseen(rows: dict[str, list[str]]) -> str:
         for label, task, ref in (("the 6 GVS categories", method_report(runs, "objectnav"), None),
                                  ("categories outside the GVS list", method_report(runs, "objectnav", "-unseen"),
                                   UNSEEN_PAPER[row])):
-            have = evaluated(runs, task)
+            baselined = [r for r in evaluated(runs, task) if _has_method(r, task, "random")]  # not --no-baselines
             rand = "-"
-            if have:
-                try:
-                    mean, lo, hi = results.bootstrap_ci(results.read_episodes(have, task, "random")["success"])
-                    rand = f"{mean:.1f} ({lo:.1f}-{hi:.1f})"
-                except ValueError:  # evaluated with --no-baselines
-                    pass
+            if baselined:
+                mean, lo, hi = results.bootstrap_ci(results.read_episodes(baselined, task, "random")["success"])
+                rand = f"{mean:.1f} ({lo:.1f}-{hi:.1f})"
             lines.append(f"| {row.upper()} | {label} | {cell(runs, task, 'success')[0]} | {cell(runs, task, 'spl')[0]} | "
                          f"{rand} | {_paper(ref)} |")
         tables += per_category(runs, method_report(runs, "objectnav", "-unseen"), f"Per category (unseen), {row.upper()}")
@@ -277,7 +280,10 @@ def claims(rows: dict[str, list[str]], table5_runs: list[str], size_banks: list[
               for r, name in (("spm", "SPM"), ("gvs", "GVS")) for task, label in TABLE4_TASKS]
     lines += [compare(f"GVS and PRR add to SPM on {label} (SR)", row("psl", task), row("spm", task))
               for task, label in TABLE4_TASKS]
-    lines.append(compare("PRR adds to SPM+GVS (ZSIN-image SR)", row("psl", image), row("spm_gvs", image)))
+    lines += [compare(f"GVS adds to SPM on {label} (SR)", row("spm_gvs", task), row("spm", task))
+              for task, label in TABLE4_TASKS]
+    lines += [compare(f"PRR adds to SPM+GVS on {label} (SR)", row("psl", task), row("spm_gvs", task))
+              for task, label in TABLE4_TASKS]
     lines.append(compare("GVS and PRR without SPM fall below ZSON on ZSIN-image (SR; the paper's text: 12.7 against "
                          "10.8)", row("zson", image), row("gvs_prr", image)))
     lines += [compare(f"SPM adds to GVS and PRR on {label} (SR)", row("psl", task), row("gvs_prr", task))

@@ -150,6 +150,23 @@ def test_paper_report_reads_each_row_in_its_methods_protocol(tmp_path):
         paper_report.claims(rows, rows["psl"])
 
 
+def test_unseen_table_takes_the_random_floor_from_the_runs_evaluated_with_it(tmp_path):
+    """Supp. Table IV's random column: seeds evaluated with --no-baselines do not hide the floor of
+    the one that was evaluated with baselines (its random episodes alone: 1 of 4 found)."""
+    from psljax import paper_report
+    for seed in (0, 1):
+        run = tmp_path / f"psl-s{seed}"
+        write_report(run, [ep("psl", 0, i, 1.0, "bed") for i in range(4)])
+        floor = [ep("random", 0, i, float(i == 0), "lamp") for i in range(4)] if seed == 0 else []
+        (run / "eval" / "objectnav-sei-unseen.json").write_text(json.dumps(
+            {"episodes": [ep("psl", 0, i, float(i < 2), "lamp") for i in range(4)] + floor}))
+    rows = paper_report.table4_runs(str(tmp_path))
+    line = [x for x in paper_report.unseen(rows).splitlines() if x.startswith("| PSL | categories outside")][0]
+    assert "| 50.0 (" in line and "| 25.0 (" in line, line
+    assert "| PSL | the 6 GVS categories | 100.0 (" in paper_report.unseen(rows)  # no random there: "-"
+    assert [x for x in paper_report.unseen(rows).splitlines() if x.startswith("| PSL | the 6")][0].split(" | ")[4] == "-"
+
+
 def test_paper_report_verdicts_follow_the_paired_interval():
     from psljax import paper_report
     rng = np.random.default_rng(1)
