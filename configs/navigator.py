@@ -21,7 +21,8 @@ the best on habitat's goal views, and 26.9 % ObjectNav; one H100, 883 s), agains
 of training on H100s) gives 52.7 % ImageNav and 40.6 % ObjectNav, above this recipe at both of its
 trained budgets (52 M and 123 M steps) on both, and InstanceNav level with it
 (pretrained/navigator-spm-115m). ImageNav still misses 60 %; training success (53 %) still rose.
-`gvs_prr` (52.4 M steps) and `gvs` (50.1 M steps, one H200) are shipped too; `spm_gvs` is untrained.
+`gvs_prr` (52.4 M steps), `gvs` (50.1 M steps, one H200) and `spm_gvs` (52.4 M steps, one H200:
+40.0 % ImageNav, 22.0 % ObjectNav) are shipped too.
 """
 from configs.ablations import apply_ablation
 from configs.default import get_config as default_config

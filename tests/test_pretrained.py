@@ -17,7 +17,8 @@ PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 # navigator (2026-12-21): 34.4 % on the card's 500 episodes in 20 houses; navigator-zson (2026-12-22):
 # 38.0 % on the same 500; navigator-spm (2026-12-22): 45.1 % on them; navigator-spm-115m
 # (2026-12-22): 52.7 % on them; navigator-spm-137m (2026-12-23): 60.1 % on them; navigator-gvs_prr
-# (2026-12-24): 31.6 % on them; navigator-gvs (2026-12-25): 31.1 % on them.
+# (2026-12-24): 31.6 % on them; navigator-gvs (2026-12-25): 31.1 % on them; navigator-spm_gvs
+# (2026-12-25): 40.0 % on them.
 @pytest.mark.parametrize("name,num_episodes,num_houses,margin", [("imagenav-2room-aux", 100, 10, 7.0),
                                                                  ("navigator", 60, 6, 10.0),
                                                                  ("navigator-zson", 60, 6, 10.0),
@@ -25,7 +26,8 @@ PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
                                                                  ("navigator-spm-115m", 60, 6, 10.0),
                                                                  ("navigator-spm-137m", 60, 6, 10.0),
                                                                  ("navigator-gvs_prr", 60, 6, 10.0),
-                                                                 ("navigator-gvs", 60, 6, 10.0)])
+                                                                 ("navigator-gvs", 60, 6, 10.0),
+                                                                 ("navigator-spm_gvs", 60, 6, 10.0)])
 def test_shipped_navigator_beats_random_on_val(tmp_path, name, num_episodes, num_houses, margin):
     run = str(tmp_path / "ship")
     shutil.copytree(os.path.join(PRETRAINED, name), run, ignore=shutil.ignore_patterns("eval"))  # the repo's folder stays
