@@ -100,11 +100,25 @@ class Bottleneck(nn.Module):
         return nn.relu(out + identity)
 
 
+class _DenseParams(nn.Module):
+    """The kernel (in, features) and bias (features,) of an nn.Dense, without applying them."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        return (self.param("kernel", nn.initializers.lecun_normal(), (in_features, self.features)),
+                self.param("bias", nn.initializers.zeros_init(), (self.features,)))
+
+
 class AttentionPool2d(nn.Module):
     """QKV attention pooling: the query is the mean token, keys/values all tokens.
 
-    x: (B, h, w, C) -> (B, output_dim). Only the mean token's query is computed (torch computes
-    every token's output and keeps token 0; the rows are independent, so the result is the same).
+    x: (B, h, w, C) -> (B, output_dim). With one query per head the key and value projections
+    move off the L = h*w + 1 tokens: q.(t_j W_k + b_k) = t_j.(W_k q) + q.b_k, whose last term is
+    the same for every j and leaves the softmax unchanged, and sum_j a_j (t_j W_v + b_v) =
+    (sum_j a_j t_j) W_v + b_v. Per image that is about 4 C^2 multiply-adds in place of 2 L C^2;
+    the result is torch's (every token's output computed, token 0 kept) up to rounding.
     """
 
     heads: int
@@ -119,11 +133,15 @@ class AttentionPool2d(nn.Module):
         pos = self.param("positional_embedding", nn.initializers.normal(c ** -0.5), (h * w + 1, c))
         tokens = tokens + pos.astype(tokens.dtype)
         head_dim = c // self.heads
-        split = lambda t: t.reshape(b, t.shape[1], self.heads, head_dim)
-        q = split(nn.Dense(c, dtype=self.dtype, name="q_proj")(tokens[:, :1]))
-        k = split(nn.Dense(c, dtype=self.dtype, name="k_proj")(tokens))
-        v = split(nn.Dense(c, dtype=self.dtype, name="v_proj")(tokens))
-        pooled = jax.nn.dot_product_attention(q, k, v).reshape(b, c)
+        q = nn.Dense(c, dtype=self.dtype, name="q_proj")(tokens[:, 0]).reshape(b, self.heads, head_dim)
+        w_k, _ = _DenseParams(c, name="k_proj")(c)
+        w_v, b_v = _DenseParams(c, name="v_proj")(c)
+        per_head = lambda m: m.astype(self.dtype).reshape(c, self.heads, head_dim)  # noqa: E731
+        u = jnp.einsum("chd,bhd->bhc", per_head(w_k), q) * head_dim ** -0.5       # (B, heads, C)
+        logits = jnp.einsum("bhc,blc->bhl", u, tokens).astype(jnp.float32)
+        a = jax.nn.softmax(logits, axis=-1).astype(self.dtype)                   # (B, heads, L)
+        pooled = jnp.einsum("bhc,chd->bhd", jnp.einsum("bhl,blc->bhc", a, tokens), per_head(w_v))
+        pooled = pooled.reshape(b, c) + b_v.astype(self.dtype)
         return nn.Dense(self.output_dim, dtype=self.dtype, name="c_proj")(pooled)
 
 
