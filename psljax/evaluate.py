@@ -426,6 +426,14 @@ def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal
     return Prepared(task, goal_mode, path, eps, scenes, data, cats, settings)
 
 
+def _bank_members(run_dir: str, goal_mode: str, support_bank: str | None) -> int | None:
+    """Members of the bank that text goals retrieved from: the `support_bank` file, else the run's
+    own support_bank.npz; None for goal modes that read no bank, or a bank made from the store."""
+    import os
+    path = support_bank or os.path.join(run_dir, sb.SUPPORT_BANK_FILE)
+    return int(sb.load_support_bank(path).count) if goal_mode in ("sei", "nearest") and os.path.exists(path) else None
+
+
 def shuffle_goals(prep: Prepared, seed: int = 0) -> Prepared:
     """The goal-blind control: each episode's goal embedding (and goal image) swapped for another
     episode's goal in the same house, by a random cyclic shift among that house's episodes; starts,
@@ -554,7 +562,7 @@ def evaluate_run(run_dir: str, task: str, *, checkpoint="latest", episodes_path:
                    for row in _episode_rows(m, seed, prep, np.arange(prep.dataset.num_episodes), r.metrics)]
     report = {"task": task, "goal_mode": goal_mode, "split": split, "run": run_dir, "checkpoint": step,
               "support_bank": support_bank,
-              "support_bank_members": int(sb.load_support_bank(support_bank).count) if support_bank else None,
+              "support_bank_members": _bank_members(run_dir, goal_mode, support_bank),
               "env_steps": run.env_steps, "episodes_file": prep.episodes_path,
               "num_episodes": prep.dataset.num_episodes, "seeds": seeds,
               "deterministic": deterministic, "max_steps": prep.settings.max_steps,

@@ -171,14 +171,14 @@ def banks(runs: list[str]) -> str:
 def _bank_size(runs: list[str], stem: str | None) -> str:
     """Members of a bank: the run's own support_bank.npz (stem None), else <run>/eval/banks/<stem>.npz
     (where `python -m psljax.goals bank --out` puts a bank small enough to ship), else the count its
-    reports recorded (`support_bank_members`), '-' when none of these is there."""
+    SEI reports recorded (`support_bank_members`), '-' when none of these is there."""
     from psljax.support_bank import SUPPORT_BANK_FILE
     for r in runs:
         path = os.path.join(r, SUPPORT_BANK_FILE) if stem is None else os.path.join(r, "eval", "banks", f"{stem}.npz")
         if os.path.exists(path):
             with np.load(path) as z:
                 return str(z["members"].shape[0])
-        for report in [] if stem is None else sorted(glob.glob(os.path.join(r, "eval", f"*-sei-bank-{stem}.json"))):
+        for report in sorted(glob.glob(os.path.join(r, "eval", "*-sei.json" if stem is None else f"*-sei-bank-{stem}.json"))):
             with open(report) as f:
                 members = json.load(f).get("support_bank_members")
             if members is not None:

@@ -373,6 +373,7 @@ def test_every_task_and_goal_mode_end_to_end(run_dir, data_dir, task, goal_mode)
     saved = json.load(open(path))
     assert saved["checkpoint"] == 2 and saved["goal_mode"] == mode and saved["num_episodes"] == 4
     assert saved["success_distance"] == (1.0 if task == "imagenav" else 0.1)
+    assert saved["support_bank_members"] == (48 if mode in ("sei", "nearest") else None)  # the run's own bank
     methods = ["psl", "random", "forward"] if report["methods"].keys() != {"psl"} else ["psl"]
     assert list(saved["methods"]) == methods
     for m in methods:

@@ -108,6 +108,9 @@ def test_paper_report_rows_fill_from_runs_and_say_not_run(tmp_path):
     big = tmp_path / "psl-s1" / "eval" / "objectnav-sei-bank-big.json"  # a bank too large to ship: its report's count
     big.write_text(json.dumps({"episodes": [ep("psl", 0, i, 1.0, "bed") for i in range(4)], "support_bank_members": 7}))
     assert paper_report.banks(runs).splitlines()[3].startswith("| big | 7 | not run | not run | 100.0 (")
+    own = tmp_path / "psl-s1" / "eval" / "instancenav_text-sei.json"  # the own bank's count, from its SEI report
+    own.write_text(json.dumps({**json.loads(own.read_text()), "support_bank_members": 5}))
+    assert paper_report.banks(runs).splitlines()[2].startswith("| the run's own (lambda 0.8, training goal views) | 5 |")
     lines = paper_report.claims(rows4, runs, ["random1k", "big"], "big").splitlines()
     assert "- A larger support bank lifts InstanceNav text goals: big (7 members) over random1k (-) (SR): **not run**." in lines
     assert any(x.startswith("- A larger support bank lifts ObjectNav goals: big (7 members) over random1k (-) (SR): "
