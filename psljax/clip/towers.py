@@ -117,8 +117,8 @@ class AttentionPool2d(nn.Module):
     x: (B, h, w, C) -> (B, output_dim). With one query per head the key and value projections
     move off the L = h*w + 1 tokens: q.(t_j W_k + b_k) = t_j.(W_k q) + q.b_k, whose last term is
     the same for every j and leaves the softmax unchanged, and sum_j a_j (t_j W_v + b_v) =
-    (sum_j a_j t_j) W_v + b_v. Per image that is about 4 C^2 multiply-adds in place of 2 L C^2;
-    the result is torch's (every token's output computed, token 0 kept) up to rounding.
+    (sum_j a_j t_j) W_v + b_v. Per image that is 2 C^2 + 2 L heads C multiply-adds in place of
+    2 L C^2; the result is torch's (every token's output computed, token 0 kept) up to rounding.
     """
 
     heads: int
