@@ -427,11 +427,10 @@ def prepare(run: RunPolicy, task: str, *, episodes_path: str | None = None, goal
 
 
 def _bank_members(run_dir: str, goal_mode: str, support_bank: str | None) -> int | None:
-    """Members of the bank that text goals retrieved from: the `support_bank` file, else the run's
-    own support_bank.npz; None for goal modes that read no bank, or a bank made from the store."""
-    import os
-    path = support_bank or os.path.join(run_dir, sb.SUPPORT_BANK_FILE)
-    return int(sb.load_support_bank(path).count) if goal_mode in ("sei", "nearest") and os.path.exists(path) else None
+    """Members of the bank file text goals retrieved from (`goals.support_bank_file`); None for goal
+    modes that read no bank, or a bank made from the store."""
+    path = goals.support_bank_file(run_dir, support_bank) if goal_mode in ("sei", "nearest") else None
+    return int(sb.load_support_bank(path).count) if path else None
 
 
 def shuffle_goals(prep: Prepared, seed: int = 0) -> Prepared:

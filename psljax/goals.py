@@ -36,18 +36,25 @@ def goal_images(scenes: list[Scene], ev: episodes_lib.EvalEpisodes, size: int, b
     return out
 
 
-def support_bank(run: RunPolicy, cache_dir: str = ".cache", path: str | None = None):
-    """The support bank text goals retrieve from: the bank file `path` when given (one of
-    `bank_variant`'s), else support_bank.npz in the run folder when training saved one, else the bank
-    of the run's goal-view store (the goal views training showed, `support_bank_from_store`, lambda
-    0.8)."""
+def support_bank_file(run_dir: str, path: str | None = None) -> str | None:
+    """The bank file text goals read: `path` when given, else support_bank.npz in the run folder
+    when training saved one; None when neither is there (`support_bank` then uses the store)."""
     import os
 
+    from psljax import support_bank as sb
+    own = os.path.join(run_dir, sb.SUPPORT_BANK_FILE)
+    return path or (own if os.path.exists(own) else None)
+
+
+def support_bank(run: RunPolicy, cache_dir: str = ".cache", path: str | None = None):
+    """The support bank text goals retrieve from: `support_bank_file` (the bank file `path`, one of
+    `bank_variant`'s, or the run's own), else the bank of the run's goal-view store (the goal views
+    training showed, `support_bank_from_store`, lambda 0.8)."""
     from psljax import experiment
     from psljax import support_bank as sb
-    own = os.path.join(run.run_dir, sb.SUPPORT_BANK_FILE)
-    if path or os.path.exists(own):
-        return sb.load_support_bank(path or own, clip_id=run.clip.model_id)
+    path = support_bank_file(run.run_dir, path)
+    if path:
+        return sb.load_support_bank(path, clip_id=run.clip.model_id)
     store = experiment.world(run.config, cache_dir, run.clip)[-1]
     views = int(np.prod(store.embeddings.shape[:-1]))
     return sb.support_bank_from_store(store, capacity=min(sb.DEFAULT_CAPACITY, views))
