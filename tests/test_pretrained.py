@@ -1,15 +1,21 @@
 """The shipped navigators (pretrained/, docs/NAVIGATOR_MODEL_CARD.md) on the CPU: each loads offline
 from its folder, and on ImageNav episodes in held-out val houses of its own world (generated afresh)
 it clearly beats the random policy on the same episodes."""
+import json
 import os
 import shutil
 
 import pytest
 
+from envs import episodes as episodes_lib
 from psljax import evaluate
 from psljax.policy import run_config
 
 PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pretrained")
+
+# The random and forward-only rows, evaluated once per episode set and time limit: the folders of
+# one world (the eight navigators) generate the same val episodes.
+_BASELINES: dict = {}
 
 
 # folder, episodes, houses, margin over random (points). Measured on the 2-core CPU, seed 0:
@@ -31,9 +37,14 @@ PRETRAINED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 def test_shipped_navigator_beats_random_on_val(tmp_path, name, num_episodes, num_houses, margin):
     run = str(tmp_path / "ship")
     shutil.copytree(os.path.join(PRETRAINED, name), run, ignore=shutil.ignore_patterns("eval"))  # the repo's folder stays
-    evaluate.default_episodes(run, "imagenav", run_config(run), num_episodes=num_episodes, num_houses=num_houses)
-    report = evaluate.evaluate_run(run, "imagenav", seeds=1, progress=False)
-    agent = run_config(run).agent.kind  # the method row of the folder's own agent: psl or zson
-    sr = {m: report["methods"][m]["overall"]["success"]["mean"] for m in (agent, "random", "forward")}
+    config = run_config(run)
+    path = evaluate.default_episodes(run, "imagenav", config, num_episodes=num_episodes, num_houses=num_houses)
+    key = (json.dumps(episodes_lib.load_episodes(path), sort_keys=True), int(config.env.max_steps))
+    report = evaluate.evaluate_run(run, "imagenav", seeds=1, progress=False, baselines=key not in _BASELINES)
+    agent = config.agent.kind  # the method row of the folder's own agent: psl or zson
+    if key not in _BASELINES:
+        _BASELINES[key] = {m: report["methods"][m] for m in evaluate.BASELINES}
+    rows = _BASELINES[key]
+    sr = {m: row["overall"]["success"]["mean"] for m, row in {agent: report["methods"][agent], **rows}.items()}
     assert report["num_episodes"] == num_episodes and report["split"] == "val"
     assert sr[agent] >= max(2 * sr["random"], sr["random"] + margin), sr
