@@ -32,7 +32,9 @@ def parse_args(argv):
     p.add_argument("--support-bank", default=None, help="bank file for sei/nearest (python -m psljax.goals bank)")
     p.add_argument("--tag", default="", help="suffix of the report's name, e.g. for another --episodes file")
     p.add_argument("--seeds", type=int, default=1, help="repeat with seeds 0..N-1; report mean and std")
-    p.add_argument("--num-envs", type=int, default=None, help="episodes per batch (default: all at once)")
+    p.add_argument("--num-envs", type=int, default=None,
+                   help="parallel episode slots, each taking the next episode when its own ends "
+                        "(default: every episode at once on a GPU, 64 on the CPU)")
     p.add_argument("--max-steps", type=int, default=None, help="default: the run's env.max_steps")
     p.add_argument("--deterministic", action="store_true", help="greedy actions (default: sampled, as the reference)")
     p.add_argument("--videos", type=int, default=0, metavar="K", help="write K episodes as mp4 (gif without ffmpeg)")

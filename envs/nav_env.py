@@ -335,7 +335,7 @@ def pointgoal(agent_xy, agent_yaw, goal_xy):
     return jnp.stack([jnp.linalg.norm(d, axis=-1), jnp.cos(phi), jnp.sin(phi)], -1).astype(jnp.float32)
 
 
-def _where(cond, a, b):
+def tree_where(cond, a, b):
     """Trees a where cond else b; cond () or (B,), broadcast over each leaf's trailing axes."""
     cond = jnp.asarray(cond)
     return jax.tree.map(lambda x, y: jnp.where(cond.reshape(cond.shape + (1,) * (jnp.ndim(x) - cond.ndim)), x, y),
@@ -527,7 +527,7 @@ class NavEnv(brax.envs.base.Env):
         rng, key = jax.random.split(state.rng)
         xy, yaw, pitch, episode = (pose.xy, pose.yaw, pose.pitch, ep.replace(distance=distance, angle=angle, stats=stats))
         if self.auto_reset:
-            xy, yaw, pitch, episode = _where(done, self._new_episode(self.source.sample(key, self.task)),
+            xy, yaw, pitch, episode = tree_where(done, self._new_episode(self.source.sample(key, self.task)),
                                              (xy, yaw, pitch, episode))
             steps = jnp.where(done, 0, steps)
         return State(
@@ -552,9 +552,13 @@ class NavEnv(brax.envs.base.Env):
     def reset_batch(self, rngs, starts: EpisodeStart | None = None) -> State:
         """`jax.vmap(reset)(rngs, starts)` for keys (B, ...) and optional starts (B,), rendering the
         batch in one renderer call."""
+        return self._observe_batch(self.start_batch(rngs, starts))
+
+    def start_batch(self, rngs, starts: EpisodeStart | None = None) -> State:
+        """`reset_batch` without the render (obs = {}; `observe_batch` fills it)."""
         if starts is None:
-            return self._observe_batch(jax.vmap(self._reset_state)(rngs))
-        return self._observe_batch(jax.vmap(self._reset_state)(rngs, starts))
+            return jax.vmap(self._reset_state)(rngs)
+        return jax.vmap(self._reset_state)(rngs, starts)
 
     def observe_batch(self, states: State) -> State:
         """`states` (leading axis B) with `obs` rendered again from their poses and episodes: obs is
@@ -564,7 +568,12 @@ class NavEnv(brax.envs.base.Env):
     def step_batch(self, states: State, actions) -> State:
         """`jax.vmap(step)(states, actions)` with one batched render: the same states, faster when
         the renderer culls per batch (a vmapped `lax.cond` runs both of its branches)."""
-        return self._observe_batch(jax.vmap(self._advance)(states, actions))
+        return self._observe_batch(self.advance_batch(states, actions))
+
+    def advance_batch(self, states: State, actions) -> State:
+        """`step_batch` without the render (obs = {}; `observe_batch` fills it): a caller may
+        change some states (e.g. start new episodes) before the one render of the step."""
+        return jax.vmap(self._advance)(states, actions)
 
 
 @jax.tree_util.register_pytree_node_class
@@ -592,8 +601,12 @@ class FreezeDone(brax.envs.base.Wrapper):
         return self.env.reset_batch(rngs, starts)
 
     def step(self, state: State, action) -> State:
-        return _where(state.done > 0, state, self.env.step(state, action))
+        return tree_where(state.done > 0, state, self.env.step(state, action))
 
     def step_batch(self, states: State, actions) -> State:
         """`step` for a batch (B,) with one batched render."""
-        return _where(states.done > 0, states, self.env.step_batch(states, actions))
+        return self.env.observe_batch(self.advance_batch(states, actions))
+
+    def advance_batch(self, states: State, actions) -> State:
+        """`step_batch` without the render (obs = {}): ended episodes stay as they are."""
+        return tree_where(states.done > 0, states.replace(obs={}), self.env.advance_batch(states, actions))

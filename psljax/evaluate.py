@@ -1,10 +1,12 @@
-"""Batch evaluation on episode datasets (paper Sec. 5): every episode of a batch runs as one parallel
-environment in one jitted program, a `lax.scan` over steps of vmapped episodes.
+"""Batch evaluation on episode datasets (paper Sec. 5): the episodes run in B parallel slots of one
+jitted program, a `lax.scan` over steps of vmapped environments; a slot whose episode ends starts
+the next episode of the dataset in the same step (habitat's vectorised evaluation, where each
+environment goes on to the next episode), so no slot idles while episodes are left.
 
 Evaluation steps training's environment, `envs.nav_env.NavEnv`, over the dataset's episodes
-(`DatasetEpisodes`): each episode starts from its dataset start pose and goal (no random reset),
-and `FreezeDone` freezes an episode once it ends (STOP, or `max_steps` actions): its state and
-metrics no longer change, and its later actions are recorded as STOP. The agent acts through
+(`DatasetEpisodes`): each episode starts from its dataset start pose and goal (no random reset)
+and ends at STOP or after `max_steps` actions; its trajectory then repeats its last pose, with
+STOP as its later actions, and `FreezeDone` keeps a slot that has no episode left as it is. The agent acts through
 `psljax.policy`, as in training (without augmentation). Metrics follow habitat
 (`envs.metrics`): success = STOP with geodesic distance to the nearest goal point below the task's
 success distance (ImageNav 1.0 m to the goal position, ObjectNav / InstanceNav 0.1 m to a
@@ -14,7 +16,8 @@ Goals come from `psljax.goals`: image goals rendered at the episode's goal camer
 through the goal mode (`GOAL_MODES`: 'sei', 'text', 'nearest').
 
 Randomness: episode e of seed s draws its step-t action with key fold_in(fold_in(key(s), e), t),
-so an episode's actions do not depend on which batch it ran in.
+with t the episode's own step count, so its actions do not depend on the slot or the number of
+slots it ran in.
 
     run = load_policy(run_dir)                    # psljax.policy
     result = evaluate(run.policy, run.params, dataset, settings, seed=0)
@@ -121,34 +124,73 @@ class Rollout:
     key: Any
 
 
+@flax.struct.dataclass
+class Queue:
+    """The episodes of B slots: episode (B,) int32, the one each slot runs (E once none is left for
+    it); next () int32, the first episode no slot has taken; results {metric: (E + 1,) float32}, each
+    episode's metrics once it ended (row E takes the writes of slots that run none)."""
+
+    episode: Any
+    next: Any
+    results: dict
+
+
+def _episode_keys(seed_key, index):
+    """The keys fold_in(seed_key, index) of episodes `index` (B,)."""
+    return jax.vmap(lambda i: jax.random.fold_in(seed_key, i))(index)
+
+
 @jax.jit
 def _start(env, index, seed_key) -> tuple:
     """Episodes `index` (B,) at their dataset starts, and their keys fold_in(seed_key, index)."""
-    keys = jax.vmap(lambda i: jax.random.fold_in(seed_key, i))(index)
+    keys = _episode_keys(seed_key, index)
     return env.reset_batch(keys, env.source.episode(index)), keys
 
 
 @functools.lru_cache(maxsize=16)
 def _compiled(policy: Policy, chunk: int, deterministic: bool):
-    """jit of `chunk` steps (params and the environment are arguments, so one program serves every
-    checkpoint of a run and every task's dataset of the same shapes). Episodes that ended are
-    frozen by the env; their later actions are STOP."""
+    """jit of `chunk` steps of B slots (params and the environment are arguments, so one program
+    serves every checkpoint of a run and every task's dataset of the same shapes). A slot whose
+    episode ends writes its metrics to the queue's results and starts the next episode of the
+    queue in the same step (one render for the step); with none left it stays frozen, playing STOP.
+    Records per step (chunk, B): the pose after the action, the action, the slot's episode, that
+    episode's step count after it, and whether the slot ran one."""
 
-    def run(params, env, s: Rollout, t0):
-        def body(s: Rollout, t):
-            keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(s.key)
-            action, carry, _ = policy.act(params, s.env.obs, s.carry, keys, deterministic)
-            action = jnp.where(s.env.done > 0, STOP, action)
-            states = env.step_batch(s.env, action)
-            return Rollout(states, carry, s.key), (states.agent_xy, states.agent_yaw, states.camera_pitch, action)
-        return jax.lax.scan(body, s, t0 + jnp.arange(chunk))
+    def run(params, env, s: Rollout, q: Queue, seed_key):
+        sink = q.results["success"].shape[0] - 1   # E
+
+        def body(carry, _):
+            s, q = carry
+            keys = jax.vmap(jax.random.fold_in)(s.key, s.env.info["steps"])   # step t of each episode
+            action, policy_carry, _ = policy.act(params, s.env.obs, s.carry, keys, deterministic)
+            running = s.env.done == 0
+            action = jnp.where(running, action, STOP)
+            stepped = env.advance_batch(s.env, action)
+            ended = running & (stepped.done > 0)
+            rows = jnp.where(ended, q.episode, sink)
+            results = {m: r.at[rows].set(stepped.metrics[m]) for m, r in q.results.items()}
+            new = q.next + jnp.cumsum(ended) - 1          # the queue's next episodes, in slot order
+            take = ended & (new < sink)
+            new = jnp.where(take, new, jnp.minimum(q.episode, sink - 1))
+            fresh = env.start_batch(_episode_keys(seed_key, new), env.source.episode(new))
+            states = env.observe_batch(nav_env.tree_where(take, fresh, stepped))
+            policy_carry = nav_env.tree_where(take, policy.init_carry(action.shape[0]), policy_carry)
+            episode = jnp.where(take, new, jnp.where(ended, sink, q.episode))
+            record = {"xy": stepped.agent_xy, "yaw": stepped.agent_yaw, "pitch": stepped.camera_pitch,
+                      "action": action, "episode": q.episode, "steps": stepped.info["steps"], "running": running,
+                      "ended": ended}
+            return (Rollout(states, policy_carry, _episode_keys(seed_key, new)),
+                    Queue(episode, q.next + take.sum(), results)), record
+
+        return jax.lax.scan(body, (s, q), None, length=chunk)
 
     return jax.jit(run)
 
 
 class EvalResult(NamedTuple):
     """metrics {name: (E,) float}; trajectory {xy (T+1, E, 2), yaw, pitch (T+1, E), action (T, E)}
-    with T the steps run (frames after an episode's end repeat its final pose)."""
+    with T the longest episode's actions (frames after an episode's end repeat its final pose,
+    and its actions there are STOP)."""
 
     metrics: dict
     trajectory: dict
@@ -163,65 +205,77 @@ def check_dataset(policy_inputs, data: EvalDataset, settings: EvalSettings) -> N
         raise ValueError(f"max_steps = {settings.max_steps}: must be >= 1")
 
 
+CPU_SLOTS = 64
+
+
+def default_num_envs(num_episodes: int) -> int:
+    """Slots `evaluate` runs when none is given: every episode at once on an accelerator; on the
+    CPU, whose step costs grow with the batch, CPU_SLOTS, refilled as episodes end."""
+    return num_episodes if jax.default_backend() != "cpu" else min(num_episodes, CPU_SLOTS)
+
+
 def evaluate(policy_fn: Policy, params, dataset: EvalDataset, settings: EvalSettings, *, seed: int = 0,
              num_envs: int | None = None, chunk_steps: int = 16, deterministic: bool = False,
              progress: bool = True, on_batch: Callable | None = None, desc: str = "eval") -> EvalResult:
     """Run every episode of `dataset` with `policy_fn` (module docstring); returns an EvalResult.
 
-    Episodes run `num_envs` at a time (default: all in one batch; the last batch is padded with
-    repeats of its last episode, dropped from the results), `chunk_steps` steps per jitted call
-    (a tqdm bar counts them; a batch stops once all its episodes ended). deterministic: greedy
-    actions. on_batch(indices (B,), metrics {name: (B,)}) is called after each batch (e.g. to
-    append results to a file).
+    Episodes run in `num_envs` slots (default `default_num_envs`): slot i starts episode i, and
+    each slot whose episode ends takes the next episode not yet started, in the same step, until
+    none is left. `chunk_steps` steps per jitted call (a tqdm bar counts ended episodes); the
+    calls stop once every episode ended. Results do not depend on num_envs (each episode's keys
+    are its own). deterministic: greedy actions. on_batch(indices (K,), metrics {name: (K,)}) is
+    called after each call with the episodes that ended in it (e.g. to append them to a file).
     """
     e = dataset.num_episodes
-    b = min(num_envs or e, e)
+    b = min(num_envs or default_num_envs(e), e)
     if b < 1:
         raise ValueError(f"num_envs = {num_envs}: must be >= 1")
     chunk = max(1, min(chunk_steps, settings.max_steps))
     run = _compiled(policy_fn, chunk, deterministic)
     env = eval_env(dataset, settings)
     seed_key = jax.random.key(seed)
-    out = {m: np.zeros(e, np.float32) for m in METRICS}
-    num_chunks = -(-settings.max_steps // chunk)
-    traj = {k: [] for k in ("xy", "yaw", "pitch", "action")}
-    batches = [np.arange(i, min(i + b, e)) for i in range(0, e, b)]
-    bar = tqdm.tqdm(total=len(batches) * num_chunks * chunk, desc=desc, unit="step", disable=not progress,
-                    dynamic_ncols=True, leave=False)
-    for idx in batches:
-        padded = np.concatenate([idx, np.full(b - len(idx), idx[-1])]).astype(np.int32)
-        states, keys = _start(env, jnp.asarray(padded), seed_key)
-        s = Rollout(states, policy_fn.init_carry(b), keys)
-        parts = {"xy": [np.asarray(s.env.agent_xy)[None]], "yaw": [np.asarray(s.env.agent_yaw)[None]],
-                 "pitch": [np.asarray(s.env.camera_pitch)[None]], "action": []}
-        for c in range(num_chunks):
-            s, (xy, yaw, pitch, action) = run(params, env, s, jnp.int32(c * chunk))
-            for k, v in zip(("xy", "yaw", "pitch", "action"), (xy, yaw, pitch, action)):
-                parts[k].append(np.asarray(v))
-            bar.update(chunk)
-            if bool(np.all(np.asarray(s.env.done) > 0)):
-                bar.update((num_chunks - c - 1) * chunk)
-                break
-        n = len(idx)
-        res = {m: np.asarray(s.env.metrics[m])[:n] for m in METRICS}
-        for m in METRICS:
-            out[m][idx] = res[m]
-        for k in traj:
-            traj[k].append(np.concatenate(parts[k])[:, :n])
-        if on_batch is not None:
-            on_batch(idx, res)
+    first = jnp.arange(b, dtype=jnp.int32)
+    states, keys = _start(env, first, seed_key)
+    s = Rollout(states, policy_fn.init_carry(b), keys)
+    q = Queue(first, jnp.int32(b), {m: jnp.zeros(e + 1, jnp.float32) for m in METRICS})
+    records, done = [], 0
+    bar = tqdm.tqdm(total=e, desc=desc, unit="episode", disable=not progress, dynamic_ncols=True, leave=False)
+    for _ in range(-(-e // b) * -(-settings.max_steps // chunk)):   # each slot's episodes end within max_steps
+        (s, q), record = run(params, env, s, q, seed_key)
+        record = {k: np.asarray(v) for k, v in record.items()}
+        records.append(record)
+        ended = record["episode"][record["ended"]]
+        if on_batch is not None and len(ended):
+            results = {m: np.asarray(r)[ended] for m, r in q.results.items()}
+            on_batch(ended, results)
+        done += len(ended)
+        bar.update(len(ended))
+        if done == e:
+            break
     bar.close()
-    return EvalResult(out, _join_batches(traj))
+    if done != e:
+        raise RuntimeError(f"evaluate: {e - done} of {e} episodes did not end within their max_steps")
+    metrics = {m: np.asarray(r)[:e] for m, r in q.results.items()}
+    return EvalResult(metrics, _trajectories(records, dataset.source.episodes, metrics["num_steps"]))
 
 
-def _join_batches(traj: dict) -> dict:
-    """Concatenate per-batch trajectories along episodes, padding shorter ones with their last row."""
-    t = max(a.shape[0] for a in traj["action"])
-    def pad(a, n):
-        return np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], 0)]) if a.shape[0] < n else a
-    out = {k: np.concatenate([pad(a, t + 1) for a in traj[k]], 1) for k in ("xy", "yaw", "pitch")}
-    out["action"] = np.concatenate([np.concatenate([a, np.full((t - a.shape[0],) + a.shape[1:], STOP, a.dtype)])
-                                    for a in traj["action"]], 1)
+def _trajectories(records: list[dict], episodes: episodes_lib.EvalEpisodes, num_steps) -> dict:
+    """Per-episode trajectories {xy (T+1, E, 2), yaw, pitch (T+1, E), action (T, E)} from the slots'
+    records (`_compiled`); row 0 is each episode's start, rows after its end repeat its last."""
+    n = np.asarray(num_steps).astype(np.int64)
+    e, t = n.shape[0], max(1, int(n.max()))
+    out = {"xy": np.zeros((t + 1, e, 2), np.float32), "yaw": np.zeros((t + 1, e), np.float32),
+           "pitch": np.zeros((t + 1, e), np.float32), "action": np.full((t, e), STOP, np.int32)}
+    out["xy"][0], out["yaw"][0] = np.asarray(episodes.start_xy), np.asarray(episodes.start_yaw)
+    for r in records:
+        ran = r["running"]
+        episode, step = r["episode"][ran], r["steps"][ran]
+        for k in ("xy", "yaw", "pitch"):
+            out[k][step, episode] = r[k][ran]
+        out["action"][step - 1, episode] = r["action"][ran]
+    last = np.minimum(np.arange(t + 1)[:, None], n[None])   # (T+1, E): frames after the end repeat the last
+    for k in ("xy", "yaw", "pitch"):
+        out[k] = np.take_along_axis(out[k], last.reshape(last.shape + (1,) * (out[k].ndim - 2)), 0)
     return out
 
 

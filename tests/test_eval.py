@@ -29,7 +29,7 @@ from psljax import support_bank as sb
 from psljax.config_check import parse_houses
 
 MAX_STEPS = 8
-NUM_ENVS = 3  # 4 episodes: a batch of 3 and a padded one; every rollout here has this shape
+NUM_ENVS = 3  # 4 episodes in 3 slots: the first slot to finish runs the fourth; most rollouts here have this shape
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +132,7 @@ def reference_episode(policy, params, prep, e, seed):
 
 
 def test_batch_evaluator_matches_one_episode_loop(agent, objectnav):
-    """4 episodes in batches of 3 (the last padded) == each episode alone, same seed: identical
+    """4 episodes in 3 slots (the fourth in the first slot to free up) == each episode alone, same seed: identical
     actions, the same metrics (habitat formulas evaluated here in NumPy)."""
     policy = agent.policy
     result = ev.evaluate(policy, agent.params, objectnav.dataset, objectnav.settings, seed=3, num_envs=NUM_ENVS,
@@ -154,6 +154,26 @@ def scripted(actions):
     def act(params, obs, carry, keys, deterministic=False):
         return table[jnp.minimum(carry, len(table) - 1)], carry + 1, {}
     return ev.Policy(lambda b: jnp.zeros((b,), jnp.int32), act)
+
+
+def test_episodes_do_not_depend_on_the_slots_they_ran_in(objectnav):
+    """Slots take the next episode as theirs end: the random policy's episodes of unequal lengths, in
+    1, 3 or 4 slots, take the same actions, poses and metrics; on_batch hands over each episode
+    once, with the metrics it ended with."""
+    seen = {}
+    runs = {b: ev.evaluate(ev.RANDOM_POLICY, None, objectnav.dataset, objectnav.settings, seed=1, num_envs=b,
+                           progress=False, on_batch=lambda i, m, b=b: seen.setdefault(b, []).append((i, m)))
+            for b in (1, NUM_ENVS, 4)}
+    assert len(set(runs[4].metrics["num_steps"])) > 1
+    for b, r in runs.items():
+        for k, v in r.trajectory.items():
+            np.testing.assert_array_equal(v, runs[4].trajectory[k], err_msg=f"{b} slots: {k}")
+        for m in ev.METRICS:
+            np.testing.assert_array_equal(r.metrics[m], runs[4].metrics[m], err_msg=f"{b} slots: {m}")
+        assert sorted(np.concatenate([i for i, _ in seen[b]]).tolist()) == [0, 1, 2, 3]
+        for i, got in seen[b]:
+            for m, v in got.items():
+                np.testing.assert_array_equal(v, r.metrics[m][i])
 
 
 def test_metrics_of_hand_made_trajectories(objectnav):
