@@ -176,6 +176,18 @@ def test_episodes_do_not_depend_on_the_slots_they_ran_in(objectnav):
                 np.testing.assert_array_equal(v, r.metrics[m][i])
 
 
+def test_eval_benchmark_prints_its_figures(run_dir, tmp_path, capsys):
+    """`python -m psljax.bench_eval` on a copy of the run (its own val episodes generated there):
+    the best seconds of each slot count, and per call the success and episode length."""
+    from psljax import bench_eval
+    run = str(tmp_path / "run")
+    shutil.copytree(run_dir, run, ignore=shutil.ignore_patterns("eval"))
+    best = bench_eval.main([run, "--slots", "2", "--episodes", "3", "--houses", "1", "--rounds", "1"])
+    assert list(best) == [2] and best[2] > 0
+    out = capsys.readouterr().out
+    assert "round 0 slots 2: " in out and "steps an episode" in out and f"slots 2: best {best[2]:.1f} s" in out
+
+
 def test_metrics_of_hand_made_trajectories(objectnav):
     """A scripted path: path length = 0.25 m per unblocked forward step (turns add nothing);
     success only with STOP inside 0.1 m; soft SPL = max(0, 1 - d_T/d_0) * l*/max(l, l*);
