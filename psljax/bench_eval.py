@@ -36,6 +36,7 @@ def main(argv=None) -> dict:
         return evaluate.evaluate(run.policy, run.params, prep.dataset, prep.settings, seed=0, progress=False,
                                  num_envs=b or None)
 
+    label = {b: b or evaluate.default_num_envs(prep.dataset.num_episodes) for b in slots}
     for b in slots:
         call(b)  # compile
     best: dict = {}
@@ -45,11 +46,11 @@ def main(argv=None) -> dict:
             res = call(b)
             s = time.perf_counter() - t
             best[b] = min(best.get(b, s), s)
-            print(f"round {r} slots {b or evaluate.default_num_envs(prep.dataset.num_episodes)}: {s:.1f} s, "
+            print(f"round {r} slots {label[b]}: {s:.1f} s, "
                   f"success {100 * res.metrics['success'].mean():.1f} %, "
                   f"{res.metrics['num_steps'].mean():.1f} steps an episode", flush=True)
     for b, s in best.items():
-        print(f"slots {b or evaluate.default_num_envs(prep.dataset.num_episodes)}: best {s:.1f} s")
+        print(f"slots {label[b]}: best {s:.1f} s")
     return best
 
 

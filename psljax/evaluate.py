@@ -172,14 +172,15 @@ def _compiled(policy: Policy, chunk: int, deterministic: bool):
             new = q.next + jnp.cumsum(ended) - 1          # the queue's next episodes, in slot order
             take = ended & (new < sink)
             new = jnp.where(take, new, jnp.minimum(q.episode, sink - 1))
-            fresh = env.start_batch(_episode_keys(seed_key, new), env.source.episode(new))
+            new_keys = _episode_keys(seed_key, new)
+            fresh = env.start_batch(new_keys, env.source.episode(new))
             states = env.observe_batch(nav_env.tree_where(take, fresh, stepped))
             policy_carry = nav_env.tree_where(take, policy.init_carry(action.shape[0]), policy_carry)
             episode = jnp.where(take, new, jnp.where(ended, sink, q.episode))
             record = {"xy": stepped.agent_xy, "yaw": stepped.agent_yaw, "pitch": stepped.camera_pitch,
                       "action": action, "episode": q.episode, "steps": stepped.info["steps"], "running": running,
                       "ended": ended}
-            return (Rollout(states, policy_carry, _episode_keys(seed_key, new)),
+            return (Rollout(states, policy_carry, new_keys),
                     Queue(episode, q.next + take.sum(), results)), record
 
         return jax.lax.scan(body, (s, q), None, length=chunk)
