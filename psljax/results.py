@@ -166,7 +166,7 @@ def table(data: dict, metrics: Sequence[str] = ("success", "spl"), per_category:
             mean, lo, hi = bootstrap_ci(data[m][:, mask])
             cells.append(f"{mean:.1f} ({lo:.1f}-{hi:.1f})")
         lines.append(f"| {label} | {int(mask.sum())} | " + " | ".join(cells) + " |")
-    row(f"all ({data['success'].shape[0]} seed rows)", np.ones(len(data["ids"]), bool))
+    row(f"all ({data['success'].shape[0]} (run, evaluation seed) rows)", np.ones(len(data["ids"]), bool))
     cats = data["category"]
     if per_category and any(c is not None for c in cats):
         for c in sorted({c for c in cats if c is not None}):

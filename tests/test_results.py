@@ -56,7 +56,7 @@ def test_read_runs_and_table(tmp_path, capsys):
     chex.assert_shape(data["success"], (3, 4))
     assert data["success"].mean() == pytest.approx(100 * 8 / 12)
     out = results.main([str(a), str(b), "--task", "objectnav-sei"])
-    assert "| all (3 seed rows) | 4 | 66.7" in out and "| bed | 2 |" in out and "| sofa | 2 |" in out
+    assert "| all (3 (run, evaluation seed) rows) | 4 | 66.7" in out and "| bed | 2 |" in out and "| sofa | 2 |" in out
     assert "0.0 (0.0-0.0)" in results.table(results.read_episodes([str(a)], "objectnav-sei", "random"))
     c = tmp_path / "c"
     write_report(c, [ep("psl", 0, i + 10, 1.0, "bed") for i in range(4)])
