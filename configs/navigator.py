@@ -4,7 +4,7 @@ sized for one H100. 64 px frames, 3- to 6-room houses (drawn per house), many tr
 
 Train it in chained runs of under 9 minutes, each resuming the last one's lean checkpoint
 (`scripts/gpu_train.sh`). Build its goal-view store on a CPU first (`python -m psljax.experiment
---config=configs/navigator.py`, about 10 minutes on 2 cores) and carry it along with the slim
+--config=configs/navigator.py`, 2 min 37 s on 2 cores for the `spm` row's, 2026-12-25) and carry it along with the slim
 wheels (`scripts/slim_wheels.sh`). docs/NAVIGATOR_MODEL_CARD.md has the measured results.
 
 Measured (2026-12-21, one H100, seed 0): 52.4 M steps in three chained calls (882 s of training at
@@ -23,6 +23,10 @@ trained budgets (52 M and 123 M steps) on both, and InstanceNav level with it
 (pretrained/navigator-spm-115m). ImageNav still misses 60 %; training success (53 %) still rose.
 `gvs_prr` (52.4 M steps), `gvs` (50.1 M steps, one H200) and `spm_gvs` (52.4 M steps, one H200:
 40.0 % ImageNav, 22.0 % ObjectNav) are shipped too.
+
+More envs hardly speed it up: the SPM agent at 4,096 envs (16 minibatches of 8,192 steps) made
+71.9k env-steps/s on an H200 against 68.6k at 1,024 (docs/PERFORMANCE.md, forty-first session);
+the 64 px render bounds the update. Learning at 4,096 envs is unmeasured.
 """
 from configs.ablations import apply_ablation
 from configs.default import get_config as default_config
