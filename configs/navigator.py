@@ -5,7 +5,8 @@ sized for one H100. 64 px frames, 3- to 6-room houses (drawn per house), many tr
 Train it in chained runs of under 9 minutes, each resuming the last one's lean checkpoint
 (`scripts/gpu_train.sh`). Build its goal-view store on a CPU first (`python -m psljax.experiment
 --config=configs/navigator.py`; the `spm` row's took 2 min 37 s on 2 cores, 2026-12-25) and carry
-it along with the slim wheels (`scripts/slim_wheels.sh`). docs/NAVIGATOR_MODEL_CARD.md has the measured results.
+it along with the slim wheels (`scripts/slim_wheels.sh`). docs/NAVIGATOR_MODEL_CARD.md has the
+measured results.
 
 Measured (2026-12-21, one H100, seed 0): 52.4 M steps in three chained calls (882 s of training at
 60.6k env-steps/s) give 35.1 % val ImageNav and 32.1 % zero-shot ObjectNav (pretrained/navigator).
